@@ -1,0 +1,1 @@
+"""The ems command: configuration, in-process and graph runners, training, reports."""

@@ -1,0 +1,1 @@
+"""Forecasts of uncontrollable net load: per-lead LightGBM + least-squares models, scenarios."""

@@ -1,0 +1,1 @@
+"""Fixed Horizon Control of the community batteries with CasADi."""
