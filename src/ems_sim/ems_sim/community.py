@@ -1,0 +1,156 @@
+"""The simulated community: data, batteries and the hour-by-hour record (pure core, no ROS).
+
+Hour ``start`` is the uncontrolled first row (as CityLearn's first time step: no battery energy);
+control runs from ``start + 1``. At the start of hour k the community reports hour k-1
+(``observation(k)``), then applies the energy requested for hour k (``apply(k, request)``).
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from .battery import Battery
+from .dataset import EXOGENOUS_COLUMNS, CommunityData
+
+TIMESERIES_COLUMNS = (
+    "step", "building_id", "non_shiftable_load_kwh", "solar_generation_kwh", "requested_energy_kwh",
+    "battery_energy_kwh", "soc_kwh", "net_consumption_kwh", "net_consumption_no_battery_kwh",
+    "price_per_kwh", "carbon_kg_per_kwh",
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class Observation:
+    """What the community publishes at the start of hour ``step`` (arrays per building)."""
+
+    step: int
+    building_ids: tuple[str, ...]
+    non_shiftable_load_kwh: np.ndarray
+    solar_generation_kwh: np.ndarray
+    battery_energy_kwh: np.ndarray
+    net_consumption_kwh: np.ndarray
+    soc_kwh: np.ndarray
+    capacity_kwh: np.ndarray
+    nominal_power_kw: np.ndarray
+    efficiency: np.ndarray
+    price_per_kwh: np.ndarray  # hours step .. step+Hp-1
+    carbon_kg_per_kwh: np.ndarray
+    exogenous_names: tuple[str, ...]
+    exogenous_values: np.ndarray  # row step-1
+    done: bool
+
+
+class Community:
+    """Batteries driven through ``hours`` hours of ``data`` from ``start``."""
+
+    def __init__(self, data: CommunityData, start: int = 0, hours: int | None = None, price_horizon: int = 24):
+        hours = data.n_hours - start if hours is None else int(hours)
+        if not 0 <= start < data.n_hours:
+            raise ValueError(f"start_step: {start} outside 0..{data.n_hours - 1}")
+        if hours < 2 or start + hours > data.n_hours:
+            raise ValueError(f"hours: {hours} must be >= 2 and start_step + hours <= {data.n_hours}")
+        self.data = data
+        self.start = start
+        self.hours = hours
+        self.price_horizon = price_horizon
+        self.batteries = [
+            Battery(b.capacity_kwh, b.nominal_power_kw, b.efficiency, b.capacity_loss_coefficient, b.loss_coefficient)
+            for b in data.batteries
+        ]
+        n = len(data.building_ids)
+        self.requested = np.zeros((hours, n))
+        self.applied = np.zeros((hours, n))
+        self.soc_end = np.zeros((hours, n))
+        self.next_step = start  # the hour that apply() expects next
+
+    @property
+    def first_control_step(self) -> int:
+        return self.start + 1
+
+    @property
+    def end(self) -> int:
+        """One past the last simulated hour."""
+        return self.start + self.hours
+
+    @property
+    def n_buildings(self) -> int:
+        return len(self.data.building_ids)
+
+    def _window(self, series: np.ndarray, step: int) -> np.ndarray:
+        """Hours step .. step+Hp-1 of a yearly series, wrapping past the end of the data."""
+        return series[np.arange(step, step + self.price_horizon) % series.shape[0]]
+
+    def observation(self, step: int) -> Observation:
+        if not self.start < step <= self.end:
+            raise ValueError(f"step: {step} outside {self.start + 1}..{self.end}")
+        i = step - 1 - self.start
+        d = self.data
+        load = d.non_shiftable_load_kwh[step - 1]
+        solar = d.solar_generation_kwh[step - 1]
+        return Observation(
+            step=step,
+            building_ids=d.building_ids,
+            non_shiftable_load_kwh=load.copy(),
+            solar_generation_kwh=solar.copy(),
+            battery_energy_kwh=self.applied[i].copy(),
+            net_consumption_kwh=load - solar + self.applied[i],
+            soc_kwh=np.array([b.soc_kwh for b in self.batteries]),
+            capacity_kwh=np.array([b.capacity_kwh for b in self.batteries]),
+            nominal_power_kw=np.array([b.nominal_power_kw for b in self.batteries]),
+            efficiency=np.array([b.efficiency for b in self.batteries]),
+            price_per_kwh=self._window(d.price_per_kwh, step),
+            carbon_kg_per_kwh=self._window(d.carbon_kg_per_kwh, step),
+            exogenous_names=EXOGENOUS_COLUMNS,
+            exogenous_values=d.exogenous[step - 1].copy(),
+            done=step == self.end,
+        )
+
+    def apply(self, step: int, request_kwh: np.ndarray) -> np.ndarray:
+        """Apply hour ``step``'s requested energies (the first hour applies none); return what was applied."""
+        if step != self.next_step:
+            raise ValueError(f"step: expected {self.next_step}, got {step}")
+        request = np.asarray(request_kwh, dtype=float)
+        if request.shape != (self.n_buildings,):
+            raise ValueError(f"request_kwh: expected {self.n_buildings} values, got shape {request.shape}")
+        if not np.all(np.isfinite(request)):
+            raise ValueError("request_kwh: non-finite value")
+        i = step - self.start
+        if step == self.start:
+            request = np.zeros_like(request)
+        else:
+            self.applied[i] = [b.charge(e) for b, e in zip(self.batteries, request)]
+        self.requested[i] = request
+        self.soc_end[i] = [b.soc_kwh for b in self.batteries]
+        self.next_step += 1
+        return self.applied[i].copy()
+
+    @property
+    def finished(self) -> bool:
+        return self.next_step == self.end
+
+    def timeseries(self):
+        """The run's record as a long DataFrame, one row per hour and building (DESIGN.md section 6)."""
+        import pandas as pd
+
+        d = self.data
+        n_done = self.next_step - self.start
+        rows = slice(self.start, self.start + n_done)
+        load = d.non_shiftable_load_kwh[rows]
+        solar = d.solar_generation_kwh[rows]
+        applied = self.applied[:n_done]
+        shape = load.shape
+        columns = {
+            "step": np.repeat(np.arange(self.start, self.start + n_done), shape[1]),
+            "building_id": np.tile(np.array(d.building_ids), n_done),
+            "non_shiftable_load_kwh": load.ravel(),
+            "solar_generation_kwh": solar.ravel(),
+            "requested_energy_kwh": self.requested[:n_done].ravel(),
+            "battery_energy_kwh": applied.ravel(),
+            "soc_kwh": self.soc_end[:n_done].ravel(),
+            "net_consumption_kwh": (load - solar + applied).ravel(),
+            "net_consumption_no_battery_kwh": (load - solar).ravel(),
+            "price_per_kwh": np.repeat(d.price_per_kwh[rows], shape[1]),
+            "carbon_kg_per_kwh": np.repeat(d.carbon_kg_per_kwh[rows], shape[1]),
+        }
+        return pd.DataFrame(columns, columns=list(TIMESERIES_COLUMNS))

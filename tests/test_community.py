@@ -1,0 +1,68 @@
+"""Community core and plan book: the record, the first uncontrolled hour, fallbacks, bad input."""
+import numpy as np
+import pytest
+
+from ems_sim.community import Community, TIMESERIES_COLUMNS
+from ems_sim.dataset import DatasetError, load_phase
+from ems_sim.plan_book import Plan, PlanBook
+
+
+@pytest.fixture(scope="module")
+def phase3():
+    return load_phase("3")
+
+
+def test_dataset_phase3(phase3):
+    assert phase3.building_ids == tuple(f"Building_{i}" for i in range(11, 18))
+    assert phase3.n_hours == 8760
+    assert all(b.capacity_kwh == 6.4 and b.nominal_power_kw == 5.0 for b in phase3.batteries)
+    assert np.all(phase3.solar_generation_kwh >= 0)
+
+
+def test_dataset_errors_name_the_field():
+    with pytest.raises(DatasetError, match="phase"):
+        load_phase("9")
+    with pytest.raises(DatasetError, match="buildings: Building_4 not in phase 3"):
+        load_phase("3", ["11", "4"])
+
+
+def test_first_hour_applies_nothing_and_record_is_consistent(phase3):
+    com = Community(phase3.select(["Building_11", "Building_12"]), start=10, hours=5)
+    applied0 = com.apply(10, np.array([3.0, -2.0]))
+    assert np.all(applied0 == 0)
+    for k in range(11, 15):
+        obs = com.observation(k)
+        assert obs.step == k and obs.price_per_kwh.shape == (24,)
+        com.apply(k, np.array([2.0, 1.0]))
+    assert com.finished and com.observation(15).done
+    ts = com.timeseries()
+    assert list(ts.columns) == list(TIMESERIES_COLUMNS) and len(ts) == 10
+    b11 = ts[ts.building_id == "Building_11"]
+    np.testing.assert_allclose(
+        b11.net_consumption_kwh, b11.non_shiftable_load_kwh - b11.solar_generation_kwh + b11.battery_energy_kwh)
+    assert b11.soc_kwh.iloc[-1] > 0
+    obs = com.observation(15)
+    np.testing.assert_allclose(obs.soc_kwh, ts.groupby("building_id").soc_kwh.last().to_numpy())
+
+
+def test_apply_rejects_bad_requests(phase3):
+    com = Community(phase3, hours=3)
+    with pytest.raises(ValueError, match="request_kwh"):
+        com.apply(0, np.zeros(3))
+    with pytest.raises(ValueError, match="request_kwh"):
+        com.apply(0, np.full(7, np.nan))
+    with pytest.raises(ValueError, match="step"):
+        com.apply(1, np.zeros(7))
+
+
+def test_plan_book_commitment_and_fallbacks():
+    book = PlanBook(2)
+    energy, why = book.energy_for(5)
+    assert np.all(energy == 0) and why.startswith("fallback")
+    book.add(Plan(5, 2, np.arange(8.0).reshape(2, 4)))
+    assert book.energy_for(5)[1] == "plan" and list(book.energy_for(6)[0]) == [1.0, 5.0]
+    energy, why = book.energy_for(7)  # past commitment, still inside the horizon
+    assert list(energy) == [2.0, 6.0] and "past its commitment" in why
+    assert book.energy_for(9)[1].startswith("fallback: no plan")
+    with pytest.raises(ValueError, match="energy_kwh"):
+        book.add(Plan(7, 1, np.full((2, 4), np.nan)))
