@@ -7,5 +7,6 @@ export AMENT_PREFIX_PATH="$VIRTUAL_ENV${AMENT_PREFIX_PATH:+:$AMENT_PREFIX_PATH}"
 source "$_EMS_ROOT/ros2_ws/install/local_setup.bash"
 export RMW_IMPLEMENTATION="${RMW_IMPLEMENTATION:-rmw_fastrtps_cpp}"
 export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
-export ROS_DOMAIN_ID="${ROS_DOMAIN_ID:-42}"
+# the `ems` command (installed where `ros2 run ems_bringup ems` would find it)
+export PATH="$_EMS_ROOT/ros2_ws/install/ems_bringup/lib/ems_bringup:$PATH"
 unset _EMS_ROOT

@@ -5,7 +5,7 @@ origins of a year, one lead) and the online path (one origin, all leads), so the
 construction.
 
 Causality by construction: a forecast at origin ``k`` may use rows ``0 .. k-1`` only. Every value a
-feature reads is fetched by :func:`_past`, which takes a *negative* offset relative to the origin
+feature reads is indexed through :func:`_rows`, which takes a *negative* offset relative to the origin
 (``row = k + offset``, ``offset <= -1``) and refuses anything else. Weather at a future target hour
 comes from the 6/12/24 h prediction columns of rows already published (the shortest prediction that
 reaches the target, as a real forecaster would prefer the freshest forecast).
@@ -31,13 +31,29 @@ WEATHER_VARIABLES = (
 )
 _CALENDAR = ("month", "hour", "day_type")
 
+FEATURE_NAMES = (
+    *(f"net_lag_{j}" for j in range(1, N_LAGS + 1)),
+    "load_lag_1", "solar_lag_1", "net_mean_24h", "net_std_24h", "net_mean_168h", "load_mean_168h",
+    "pv_per_irradiance_168h",
+    *(f"{v}_now" for v in WEATHER_VARIABLES),
+    "net_same_hour_1d", "net_same_hour_2d", "net_same_hour_7d", "net_same_hour_mean_7d",
+    "load_same_hour_1d", "load_same_hour_7d", "solar_same_hour_1d", "solar_same_hour_max_7d",
+    *(f"{v}_target" for v in WEATHER_VARIABLES),
+    "irradiance_target_prev", "irradiance_target_next", "expected_solar_target",
+    "hour_target", "hour_target_sin", "hour_target_cos", "day_type_target", "month",
+)
 
-def _past(array: np.ndarray, origins: np.ndarray, offsets) -> np.ndarray:
-    """``array[origins + offsets]`` for offsets < 0 (broadcast); the one causal gate of this module."""
+
+def _rows(origins: np.ndarray, offsets) -> np.ndarray:
+    """Row indices ``origins + offsets`` (broadcast) for offsets < 0: the one causal gate of this module."""
     offsets = np.asarray(offsets)
     if offsets.size and offsets.max() >= 0:
         raise ValueError(f"offsets: non-causal offset {int(offsets.max())} (must be < 0)")
-    return array[origins + offsets]
+    return origins + offsets
+
+
+def _past(array: np.ndarray, origins: np.ndarray, offsets) -> np.ndarray:
+    return array[_rows(origins, offsets)]
 
 
 def _same_hour_offset(lead: int, days_back: int = 0) -> int:
@@ -67,112 +83,106 @@ class FeatureBuilder:
             (v, h): index[f"{v}_predicted_{h}h"] for v in WEATHER_VARIABLES for h in PREDICTION_HORIZONS
         }
         self._calendar = {c: index[c] for c in _CALENDAR}
-        self.names = self._feature_names()
-
-    # ------------------------------------------------------------------ names
-    @staticmethod
-    def _feature_names() -> tuple[str, ...]:
-        names = [f"net_lag_{j}" for j in range(1, N_LAGS + 1)]
-        names += ["load_lag_1", "solar_lag_1", "net_mean_24h", "net_std_24h", "net_mean_168h",
-                  "load_mean_168h", "pv_per_irradiance_168h"]
-        names += [f"{v}_now" for v in WEATHER_VARIABLES]
-        names += ["net_same_hour_1d", "net_same_hour_2d", "net_same_hour_7d", "net_same_hour_mean_7d",
-                  "load_same_hour_1d", "load_same_hour_7d", "solar_same_hour_1d", "solar_same_hour_max_7d"]
-        names += [f"{v}_target" for v in WEATHER_VARIABLES]
-        names += ["irradiance_target_prev", "irradiance_target_next", "expected_solar_target"]
-        names += ["hour_target", "hour_target_sin", "hour_target_cos", "day_type_target", "month"]
-        return tuple(names)
-
-    # --------------------------------------------------------------- weather
-    def _weather_at(self, exogenous, origins, variable, ahead) -> np.ndarray:
-        """``variable`` at ``ahead`` hours after row k-1 (ahead <= 0: a published row), [n_origins]."""
-        if ahead <= 0:
-            return _past(exogenous, origins, ahead - 1)[:, self._actual[variable]]
-        for horizon in PREDICTION_HORIZONS:
-            if ahead <= horizon:
-                return _past(exogenous, origins, ahead - 1 - horizon)[:, self._predicted[variable, horizon]]
-        # Beyond every prediction: the longest prediction of the newest row (hour k+23).
-        return _past(exogenous, origins, -1)[:, self._predicted[variable, PREDICTION_HORIZONS[-1]]]
+        self.names = FEATURE_NAMES
 
     # ---------------------------------------------------------------- build
     def build(self, load, solar, exogenous, origins, leads) -> np.ndarray:
         """Features [len(leads), len(origins), B, F] from load, solar [rows, B] and exogenous [rows, F].
 
         Needs ``WINDOW <= origin <= rows`` for every origin; rows at and after each origin are never read.
+        Vectorised over origins and leads alike: training calls it with every origin and one lead, the
+        online forecaster with one origin and every lead.
         """
         load = np.asarray(load, dtype=float)
         solar = np.asarray(solar, dtype=float)
         exogenous = np.asarray(exogenous, dtype=float)
         origins = np.asarray(origins, dtype=np.int64)
+        leads = np.asarray(leads, dtype=np.int64)
         if origins.size and (origins.min() < WINDOW or origins.max() > load.shape[0]):
             raise ValueError(f"origins: must lie in [{WINDOW}, {load.shape[0]}] (history rows)")
+        if leads.size and leads.min() < 1:
+            raise ValueError("leads: must be >= 1")
         net = load - solar
-        n_buildings = load.shape[1]
-        base = self._origin_features(net, load, solar, exogenous, origins)  # [O, B, F0]
-        per_lead = [
-            np.concatenate([base, self._lead_features(net, load, solar, exogenous, origins, int(h), base)], axis=2)
-            for h in leads
-        ]
-        out = np.stack(per_lead) if per_lead else np.empty((0, origins.size, n_buildings, len(self.names)))
-        return out
+        columns = self._origin_columns(net, load, solar, exogenous, origins)
+        columns.update(self._lead_columns(net, load, solar, exogenous, origins, leads, columns))
+        shape = (leads.size, origins.size, load.shape[1])
+        return np.stack([np.broadcast_to(columns[name], shape) for name in self.names], axis=-1)
 
-    def _origin_features(self, net, load, solar, exogenous, origins) -> np.ndarray:
+    def _origin_columns(self, net, load, solar, exogenous, origins) -> dict[str, np.ndarray]:
+        """Columns that do not depend on the lead: [O, B] per building, [O, 1] shared by buildings."""
         o = origins[:, None]
-        n_buildings = net.shape[1]
         lags = _past(net, o, -np.arange(1, N_LAGS + 1))  # [O, 24, B]
-        week = _past(net, o, np.arange(-WINDOW, 0))  # [O, 168, B]
-        load_week = _past(load, o, np.arange(-WINDOW, 0))
-        solar_week = _past(solar, o, np.arange(-WINDOW, 0))
-        irr_week = self._irradiance(_past(exogenous, o, np.arange(-WINDOW, 0)))  # [O, 168]
-        pv_ratio = solar_week.sum(axis=1) / np.maximum(irr_week.sum(axis=1), 1.0)[:, None]
+        week = np.arange(-WINDOW, 0)
+        irradiance_week = self._irradiance(_past(exogenous, o, week))  # [O, 168]
         now = _past(exogenous, origins, -1)
-        columns = [lags.transpose(0, 2, 1)]
-        columns += [c[:, :, None] for c in (
-            _past(load, origins, -1), _past(solar, origins, -1),
-            lags.mean(axis=1), lags.std(axis=1), week.mean(axis=1), load_week.mean(axis=1), pv_ratio,
-        )]
-        weather_now = np.stack([now[:, self._actual[v]] for v in WEATHER_VARIABLES], axis=1)  # [O, 4]
-        columns.append(np.broadcast_to(weather_now[:, None, :], (origins.size, n_buildings, len(WEATHER_VARIABLES))))
-        return np.concatenate(columns, axis=2)
+        columns = {f"net_lag_{j}": lags[:, j - 1] for j in range(1, N_LAGS + 1)}
+        columns.update(
+            load_lag_1=_past(load, origins, -1),
+            solar_lag_1=_past(solar, origins, -1),
+            net_mean_24h=lags.mean(axis=1),
+            net_std_24h=lags.std(axis=1),
+            net_mean_168h=_past(net, o, week).mean(axis=1),
+            load_mean_168h=_past(load, o, week).mean(axis=1),
+            # PV size and orientation of this building, from its own past week: kWh per W/m2.
+            pv_per_irradiance_168h=_past(solar, o, week).sum(axis=1)
+            / np.maximum(irradiance_week.sum(axis=1), 1.0)[:, None],
+        )
+        columns.update({f"{v}_now": now[:, self._actual[v], None] for v in WEATHER_VARIABLES})
+        return columns
 
+    def _lead_columns(self, net, load, solar, exogenous, origins, leads, base) -> dict[str, np.ndarray]:
+        """Columns of the target hour: [L, O, B] per building, [L, O, 1] shared by buildings."""
+        o = origins[None, :]  # [1, O]
+        day1 = np.array([_same_hour_offset(h) for h in leads], dtype=np.int64)[:, None]  # [L, 1]
+        week1 = np.array([h - 1 - WINDOW * math.ceil(h / WINDOW) for h in leads], dtype=np.int64)[:, None]
+        days = (day1 - 24 * np.arange(7))[:, None, :]  # [L, 1, 7]
+        weather = {v: self._weather_at(exogenous, origins, v, leads) for v in WEATHER_VARIABLES}
+        irradiance = weather["diffuse_solar_irradiance"] + weather["direct_solar_irradiance"]
+        now = _past(exogenous, origins, -1)
+        hours_ahead = now[None, :, self._calendar["hour"]] - 1 + leads[:, None]  # CityLearn hours run 1..24
+        hour = np.mod(hours_ahead, 24) + 1
+        columns = dict(
+            net_same_hour_1d=_past(net, o, day1),
+            net_same_hour_2d=_past(net, o, day1 - 24),
+            net_same_hour_7d=_past(net, o, week1),
+            net_same_hour_mean_7d=_past(net, o[..., None], days).mean(axis=2),
+            load_same_hour_1d=_past(load, o, day1),
+            load_same_hour_7d=_past(load, o, week1),
+            solar_same_hour_1d=_past(solar, o, day1),
+            solar_same_hour_max_7d=_past(solar, o[..., None], days).max(axis=2),
+            irradiance_target_prev=self._irradiance_ahead(exogenous, origins, leads - 1)[..., None],
+            irradiance_target_next=self._irradiance_ahead(exogenous, origins, leads + 1)[..., None],
+            expected_solar_target=base["pv_per_irradiance_168h"][None] * irradiance[..., None],
+            hour_target=hour[..., None],
+            hour_target_sin=np.sin(2 * np.pi * hour / 24)[..., None],
+            hour_target_cos=np.cos(2 * np.pi * hour / 24)[..., None],
+            # Day types 1..7 cycle at midnight (the 2022 data has no holiday type 8).
+            day_type_target=(np.mod(now[None, :, self._calendar["day_type"]] - 1 + hours_ahead // 24, 7) + 1)[..., None],
+            month=now[:, self._calendar["month"], None],
+        )
+        columns.update({f"{v}_target": weather[v][..., None] for v in WEATHER_VARIABLES})
+        return columns
+
+    # --------------------------------------------------------------- weather
     def _irradiance(self, rows) -> np.ndarray:
         return rows[..., self._actual["diffuse_solar_irradiance"]] + rows[..., self._actual["direct_solar_irradiance"]]
 
-    def _lead_features(self, net, load, solar, exogenous, origins, lead, base) -> np.ndarray:
-        n_origins, n_buildings = origins.size, net.shape[1]
-        d1, d2 = _same_hour_offset(lead), _same_hour_offset(lead, 1)
-        w7 = lead - 1 - 168 * math.ceil(lead / 168)
-        o = origins[:, None]
-        days = d1 - 24 * np.arange(7)
-        net_days = _past(net, o, days)  # [O, 7, B]
-        per_building = [
-            _past(net, origins, d1), _past(net, origins, d2), _past(net, origins, w7), net_days.mean(axis=1),
-            _past(load, origins, d1), _past(load, origins, w7), _past(solar, origins, d1),
-            _past(solar, o, days).max(axis=1),
-        ]
-        weather = {v: self._weather_at(exogenous, origins, v, lead) for v in WEATHER_VARIABLES}
-        irr = lambda ahead: (self._weather_at(exogenous, origins, "diffuse_solar_irradiance", ahead)
-                             + self._weather_at(exogenous, origins, "direct_solar_irradiance", ahead))
-        irr_target = weather["diffuse_solar_irradiance"] + weather["direct_solar_irradiance"]
-        pv_ratio = base[:, :, self.names.index("pv_per_irradiance_168h")]
-        per_building.append(pv_ratio * irr_target[:, None])
+    def _irradiance_ahead(self, exogenous, origins, aheads) -> np.ndarray:
+        return (self._weather_at(exogenous, origins, "diffuse_solar_irradiance", aheads)
+                + self._weather_at(exogenous, origins, "direct_solar_irradiance", aheads))
 
-        now = _past(exogenous, origins, -1)
-        hours_ahead = now[:, self._calendar["hour"]] - 1 + lead  # CityLearn hours run 1..24
-        hour = np.mod(hours_ahead, 24) + 1
-        day_type = np.mod(now[:, self._calendar["day_type"]] - 1 + hours_ahead // 24, 7) + 1
-        shared = [*(weather[v] for v in WEATHER_VARIABLES), irr(lead - 1), irr(lead + 1)]
-        calendar = [hour, np.sin(2 * np.pi * hour / 24), np.cos(2 * np.pi * hour / 24), day_type,
-                    now[:, self._calendar["month"]]]
-        pb = np.stack(per_building, axis=2)  # [O, B, n_pb]
-        sh = np.stack(shared, axis=1)[:, None, :]
-        cal = np.stack(calendar, axis=1)[:, None, :]
-        # Order must follow _feature_names: per-building same-hour block (8), weather at target (4),
-        # irradiance prev/next (2), expected solar (1), calendar (5).
-        return np.concatenate([
-            pb[:, :, :8],
-            np.broadcast_to(sh[:, :, :4], (n_origins, n_buildings, 4)),
-            np.broadcast_to(sh[:, :, 4:], (n_origins, n_buildings, 2)),
-            pb[:, :, 8:],
-            np.broadcast_to(cal, (n_origins, n_buildings, cal.shape[2])),
-        ], axis=2)
+    def _weather_at(self, exogenous, origins, variable, aheads) -> np.ndarray:
+        """``variable`` at ``aheads`` [L] hours after row k-1 (<= 0: a published row), [L, O]."""
+        offsets, columns = zip(*(self._weather_source(variable, int(a)) for a in aheads))
+        offsets = np.array(offsets, dtype=np.int64)[:, None]
+        return exogenous[_rows(origins[None, :], offsets), np.array(columns)[:, None]]
+
+    def _weather_source(self, variable, ahead) -> tuple[int, int]:
+        """(row offset from the origin, column) holding ``variable`` ``ahead`` hours after row k-1."""
+        if ahead <= 0:
+            return ahead - 1, self._actual[variable]
+        for horizon in PREDICTION_HORIZONS:
+            if ahead <= horizon:
+                return ahead - 1 - horizon, self._predicted[variable, horizon]
+        # Beyond every prediction: the longest prediction of the newest row (hour k+23).
+        return -1, self._predicted[variable, PREDICTION_HORIZONS[-1]]

@@ -13,6 +13,8 @@ float64[] efficiency                 # nominal round-trip efficiency of the sche
 uint32 price_horizon                 # Hp
 float64[] price_per_kwh              # hours k .. k+Hp-1 (known tariff)
 float64[] carbon_kg_per_kwh          # hours k .. k+Hp-1 (treated as known)
+float64 previous_price_per_kwh       # hour k-1's tariff and carbon intensity (for the KPIs)
+float64 previous_carbon_kg_per_kwh
 string[] exogenous_names             # weather now and its 6/12/24 h predictions, calendar
 float64[] exogenous_values           # hour k-1 (the last published row)
 bool done                            # true on the last observation of the run

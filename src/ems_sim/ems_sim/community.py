@@ -36,6 +36,8 @@ class Observation:
     efficiency: np.ndarray
     price_per_kwh: np.ndarray  # hours step .. step+Hp-1
     carbon_kg_per_kwh: np.ndarray
+    previous_price_per_kwh: float  # hour step-1
+    previous_carbon_kg_per_kwh: float
     exogenous_names: tuple[str, ...]
     exogenous_values: np.ndarray  # row step-1
     done: bool
@@ -101,6 +103,8 @@ class Community:
             efficiency=np.array([b.efficiency for b in self.batteries]),
             price_per_kwh=self._window(d.price_per_kwh, step),
             carbon_kg_per_kwh=self._window(d.carbon_kg_per_kwh, step),
+            previous_price_per_kwh=float(d.price_per_kwh[step - 1]),
+            previous_carbon_kg_per_kwh=float(d.carbon_kg_per_kwh[step - 1]),
             exogenous_names=EXOGENOUS_COLUMNS,
             exogenous_values=d.exogenous[step - 1].copy(),
             done=step == self.end,

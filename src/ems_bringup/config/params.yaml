@@ -1,0 +1,19 @@
+# One params file for every node of the EMS graph and for the `ems` command (DESIGN.md section 6).
+# Keys below are the standard `--set` keys; node-specific paths are filled in by `ems run`.
+/**:
+  ros__parameters:
+    phase: "3"                 # CityLearn 2022 phase: 1, 2, 3 or all
+    buildings: ""              # comma-separated ids, e.g. "11,12"; empty = all of the phase
+    start_step: 0              # first hour of the run (an uncontrolled hour, as in CityLearn)
+    hours: 8760                # hours simulated
+    v_f: 1                     # forecast revision period [h]
+    v_o: 1                     # re-optimisation period [h], v_o <= v_f
+    horizon: 24                # optimiser horizon H [h]
+    forecast: "point"          # point | scenarios | perfect
+    generator: "gaussian_proportional"
+    n_scenarios: 75
+    switching_costs: true      # lambda = 0.5 when true, 0 when false
+    solver: "ipopt"            # CasADi solver plugin
+    seed: 0
+    plan_timeout_s: 30.0       # lock-step wait for a plan before the fallback [s wall]
+    model_path: ""             # trained forecaster; empty = the default under models/

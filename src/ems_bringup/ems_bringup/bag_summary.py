@@ -1,0 +1,25 @@
+"""What the run's bag says: the last metrics report and the issued forecasts (for the figures)."""
+from __future__ import annotations
+
+import pathlib
+
+import numpy as np
+from rosbags.rosbag2 import Reader
+
+from ems_sim.bag import ems_typestore
+
+
+def read_run_bag(path: pathlib.Path) -> dict:
+    store = ems_typestore()
+    metrics, forecasts, counts = {}, {}, {}
+    with Reader(path) as reader:
+        for conn, _, raw in reader.messages():
+            counts[conn.topic] = counts.get(conn.topic, 0) + 1
+            if conn.topic == "/ems/metrics":
+                msg = store.deserialize_cdr(raw, conn.msgtype)
+                metrics = dict(zip(msg.names, (float(v) for v in msg.values)))
+            elif conn.topic == "/ems/forecast":
+                msg = store.deserialize_cdr(raw, conn.msgtype)
+                forecasts[int(msg.origin_step)] = np.asarray(msg.scenarios).reshape(
+                    int(msg.n_scenarios), len(msg.building_ids), int(msg.horizon))
+    return {"metrics": metrics, "forecasts": forecasts, "counts": counts}

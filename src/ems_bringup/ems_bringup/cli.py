@@ -1,0 +1,91 @@
+"""The ``ems`` command: run the closed loop (graph or in-process) and train the forecaster."""
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import shutil
+import sys
+
+from .config import ConfigError, load_config
+
+
+def _run(args) -> int:
+    cfg = load_config(args.config, args.set)
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if cfg["forecast"] == "point":  # train (once, cached) before any node starts
+        from ems_forecaster.factory import default_model_path, load_or_train
+
+        n_leads = cfg["horizon"] + cfg["v_f"] - 1
+        cfg["model_path"] = str(cfg["model_path"] or default_model_path(n_leads, cfg["seed"]))
+        load_or_train(n_leads, cfg["seed"], cfg["model_path"], progress=not args.quiet)
+    from .outputs import save_config, write_outputs
+
+    save_config(out, cfg)
+    if args.mode == "inproc":
+        from .inproc import run_inproc
+
+        res = run_inproc(cfg, progress=not args.quiet)
+        forecasts = None
+        result = write_outputs(out, cfg, res["timeseries"], res["metrics"], res["timings"], "inproc", forecasts)
+    else:
+        import pandas as pd
+
+        from .bag_summary import read_run_bag
+        from .graph import run_graph_processes, write_node_params
+
+        bag = out / "bag"
+        if bag.exists():
+            shutil.rmtree(bag)
+        raw_ts = out / "timeseries.csv"
+        params = write_node_params(out, {**cfg, "bag_path": str(bag), "timeseries_path": str(raw_ts)})
+        timings = run_graph_processes(params, out / "logs", cfg["hours"], cfg["start_step"], not args.quiet)
+        summary = read_run_bag(bag)
+        timings["bag_messages"] = summary["counts"]
+        result = write_outputs(out, cfg, pd.read_csv(raw_ts), summary["metrics"], timings, "graph",
+                               summary["forecasts"])
+    k = result["kpis"]
+    print(json.dumps({"score": k["score"], "cost": k["cost"], "carbon": k["carbon"], "grid": k["grid"],
+                      "mae": result["forecast"]["effective"].get("mae"),
+                      "wall_s": round(result["timings"]["wall_s"], 1), "out": str(out)}))
+    return 0
+
+
+def _train(args) -> int:
+    from ems_forecaster.factory import default_model_path
+    from ems_forecaster.training import evaluate, train_from_phase
+
+    path = pathlib.Path(args.model) if args.model else default_model_path(args.leads, args.seed)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    model = train_from_phase("1", n_leads=args.leads, seed=args.seed, path=path, progress=True)
+    report = evaluate(model, phase="3")
+    print(json.dumps({"model": str(path), "phase3": report}, default=float))
+    return 0
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="ems", description=__doc__)
+    sub = parser.add_subparsers(dest="verb", required=True)
+    run = sub.add_parser("run", help="run the closed loop and write bag, kpis.json, timeseries.csv, report.png")
+    run.add_argument("--config", help="params YAML (default: ems_bringup's config/params.yaml)")
+    run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
+    run.add_argument("--mode", choices=("graph", "inproc"), default="graph")
+    run.add_argument("--out", required=True)
+    run.add_argument("--quiet", action="store_true", help="no progress bars")
+    run.set_defaults(func=_run)
+    train = sub.add_parser("train", help="fit the global forecaster on buildings 1-5 and evaluate on 11-17")
+    train.add_argument("--leads", type=int, default=24)
+    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--model", help="where to save it (default: the cache that `ems run` uses)")
+    train.set_defaults(func=_train)
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except ConfigError as exc:
+        print(f"ems: config error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

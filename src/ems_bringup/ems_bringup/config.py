@@ -1,0 +1,121 @@
+"""Run configuration: the params YAML plus ``--set key=value`` overrides, validated up front.
+
+Every error names the key that is wrong, so a broken config stops before any node starts.
+"""
+from __future__ import annotations
+
+import importlib.resources
+import pathlib
+
+import yaml
+
+# key -> type of its value (DESIGN.md section 6).
+KEYS = {
+    "phase": str, "buildings": str, "start_step": int, "hours": int, "v_f": int, "v_o": int,
+    "horizon": int, "forecast": str, "generator": str, "n_scenarios": int, "switching_costs": bool,
+    "solver": str, "seed": int, "plan_timeout_s": float, "model_path": str,
+}
+FORECASTS = ("point", "perfect")
+SOLVERS = ("ipopt", "highs")
+
+
+class ConfigError(ValueError):
+    pass
+
+
+def default_params_file() -> pathlib.Path:
+    try:
+        from ament_index_python.packages import get_package_share_directory
+
+        return pathlib.Path(get_package_share_directory("ems_bringup")) / "config" / "params.yaml"
+    except Exception:  # not installed: the source tree
+        return pathlib.Path(__file__).resolve().parents[1] / "config" / "params.yaml"
+
+
+def _coerce(key: str, value):
+    kind = KEYS[key]
+    try:
+        if kind is bool:
+            if isinstance(value, bool):
+                return value
+            text = str(value).strip().lower()
+            if text in ("true", "1", "yes"):
+                return True
+            if text in ("false", "0", "no"):
+                return False
+            raise ValueError
+        if kind is int and isinstance(value, float) and not value.is_integer():
+            raise ValueError
+        if kind is str and isinstance(value, (list, tuple)):
+            return ",".join(str(v) for v in value)
+        return kind(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{key}: expected {kind.__name__}, got {value!r}") from None
+
+
+def load_config(path: str | pathlib.Path | None = None, overrides: list[str] | dict | None = None) -> dict:
+    path = pathlib.Path(path) if path else default_params_file()
+    try:
+        doc = yaml.safe_load(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"config: no such file {path}") from None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"config: {path} is not valid YAML ({exc})") from None
+    try:
+        raw = dict(doc["/**"]["ros__parameters"])
+    except (TypeError, KeyError):
+        raise ConfigError(f"config: {path} needs a '/**: ros__parameters:' mapping") from None
+    items = overrides.items() if isinstance(overrides, dict) else [_split(o) for o in overrides or []]
+    raw.update(items)
+    unknown = sorted(set(raw) - set(KEYS))
+    if unknown:
+        raise ConfigError(f"{unknown[0]}: unknown key (known: {', '.join(KEYS)})")
+    missing = sorted(set(KEYS) - set(raw))
+    if missing:
+        raise ConfigError(f"{missing[0]}: missing from {path}")
+    cfg = {k: _coerce(k, raw[k]) for k in KEYS}
+    validate(cfg)
+    return cfg
+
+
+def _split(item: str) -> tuple[str, str]:
+    key, sep, value = item.partition("=")
+    if not sep or not key.strip():
+        raise ConfigError(f"--set: expected key=value, got {item!r}")
+    return key.strip(), value.strip()
+
+
+def validate(cfg: dict) -> None:
+    from ems_sim.dataset import DatasetError, load_phase
+
+    for key in ("v_f", "v_o", "horizon", "hours", "n_scenarios"):
+        if cfg[key] < 1:
+            raise ConfigError(f"{key}: must be >= 1, got {cfg[key]}")
+    if cfg["v_o"] > cfg["v_f"]:
+        raise ConfigError(f"v_o: {cfg['v_o']} must be <= v_f ({cfg['v_f']})")
+    if cfg["forecast"] not in FORECASTS:
+        raise ConfigError(f"forecast: {cfg['forecast']!r} is not one of {', '.join(FORECASTS)}")
+    if cfg["solver"] not in SOLVERS:
+        raise ConfigError(f"solver: {cfg['solver']!r} is not one of {', '.join(SOLVERS)}")
+    if cfg["plan_timeout_s"] <= 0:
+        raise ConfigError(f"plan_timeout_s: must be > 0, got {cfg['plan_timeout_s']}")
+    try:
+        data = load_phase(cfg["phase"], buildings_of(cfg))
+    except DatasetError as exc:
+        raise ConfigError(str(exc)) from None
+    if cfg["start_step"] < 0 or cfg["start_step"] + cfg["hours"] > data.n_hours or cfg["hours"] < 2:
+        raise ConfigError(
+            f"hours: start_step {cfg['start_step']} + hours {cfg['hours']} must lie within the "
+            f"{data.n_hours} hours of the data (and hours >= 2)"
+        )
+
+
+def buildings_of(cfg: dict) -> list[str] | None:
+    return [b.strip() for b in str(cfg["buildings"]).split(",") if b.strip()] or None
+
+
+def node_params(cfg: dict, **extra) -> dict:
+    """The ROS parameters of a node process: the run's config plus node-specific extras."""
+    params = dict(cfg)
+    params.update(extra)
+    return params

@@ -1,0 +1,70 @@
+"""What a run leaves in its folder (DESIGN.md section 6): kpis.json, timeseries.csv, config, figures."""
+from __future__ import annotations
+
+import json
+import pathlib
+
+import numpy as np
+import pandas as pd
+import yaml
+
+from ems_metrics.kpis import district_kpis
+
+KPI_KEYS = ("cost", "carbon", "ramping", "one_minus_load_factor", "grid", "score", "score_no_switching")
+
+
+def save_config(out: pathlib.Path, cfg: dict) -> pathlib.Path:
+    path = out / "config.yaml"
+    path.write_text(yaml.safe_dump({"/**": {"ros__parameters": cfg}}, sort_keys=False))
+    return path
+
+
+def kpis_from_timeseries(ts: pd.DataFrame) -> dict:
+    wide = lambda col: ts.pivot(index="step", columns="building_id", values=col).to_numpy()  # noqa: E731
+    hourly = ts.groupby("step")[["price_per_kwh", "carbon_kg_per_kwh"]].first()
+    return district_kpis(wide("net_consumption_kwh"), wide("net_consumption_no_battery_kwh"),
+                         hourly["price_per_kwh"].to_numpy(), hourly["carbon_kg_per_kwh"].to_numpy())
+
+
+def forecast_summary(report: dict) -> dict:
+    """The online forecast metrics of the last MetricsReport, grouped (by lead as lists)."""
+    out = {}
+    for prefix in ("", "issued_"):
+        group = {k[len(prefix):]: v for k, v in report.items()
+                 if k.startswith(prefix) and not k.startswith("issued_" if not prefix else "~")
+                 and k[len(prefix):] in ("mae", "mac_v", "mac_h", "es", "sdc_v", "sdc_h")}
+        leads = sorted((int(k.rsplit("_", 1)[1]), v) for k, v in report.items()
+                       if k.startswith(f"{prefix}mae_lead_"))
+        group["mae_by_lead"] = [v for _, v in leads]
+        out["effective" if not prefix else "issued"] = group
+    return out
+
+
+def write_outputs(out: pathlib.Path, cfg: dict, ts: pd.DataFrame, report: dict, timings: dict,
+                  mode: str, forecasts: dict | None = None) -> dict:
+    out.mkdir(parents=True, exist_ok=True)
+    ts.to_csv(out / "timeseries.csv", index=False, float_format="%.17g")
+    kpis = kpis_from_timeseries(ts)
+    fallbacks = ts.groupby("step")["plan_status"].first()
+    result = {
+        "kpis": {k: kpis[k] for k in KPI_KEYS},
+        "kpis_detail": kpis,
+        "forecast": forecast_summary(report),
+        "online_metrics_last_step": report,
+        "fallback_hours": int((fallbacks.str.startswith("fallback")).sum()),
+        "mode": mode,
+        "timings": timings,
+        "config": cfg,
+    }
+    (out / "kpis.json").write_text(json.dumps(result, indent=2, default=_jsonable))
+    save_config(out, cfg)
+    from .report import plot_report
+
+    plot_report(out / "report.png", ts, result, forecasts)
+    return result
+
+
+def _jsonable(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(type(value))

@@ -1,0 +1,59 @@
+"""report.png: net load with and without the EMS, SOC, a forecast fan chart and the KPIs."""
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def plot_report(path, ts, result, forecasts: dict | None = None, week_start: int | None = None) -> None:
+    district = ts.groupby("step")[["net_consumption_kwh", "net_consumption_no_battery_kwh"]].sum()
+    steps = district.index.to_numpy()
+    if week_start is None:
+        week_start = int(steps[0] + max(0, min(len(steps) - 168, len(steps) // 2)))
+    week = (steps >= week_start) & (steps < week_start + 168)
+
+    fig, axes = plt.subplots(2, 2, figsize=(15, 9), constrained_layout=True)
+    ax = axes[0, 0]
+    ax.plot(steps[week], district["net_consumption_no_battery_kwh"].to_numpy()[week], label="no battery", color="0.6")
+    ax.plot(steps[week], district["net_consumption_kwh"].to_numpy()[week], label="with EMS", color="C0")
+    ax.set(title="District net consumption (one week)", xlabel="hour", ylabel="kWh")
+    ax.axhline(0, color="k", lw=0.5)
+    ax.legend()
+
+    ax = axes[0, 1]
+    soc = ts.pivot(index="step", columns="building_id", values="soc_kwh")
+    soc.loc[week_start:week_start + 167].plot(ax=ax, legend=False, lw=1)
+    ax.set(title="State of charge per building (same week)", xlabel="hour", ylabel="kWh")
+
+    ax = axes[1, 0]
+    actual = (ts.groupby("step")["net_consumption_no_battery_kwh"].sum())
+    ax.plot(actual.loc[week_start:week_start + 167], color="k", lw=1.5, label="actual")
+    if forecasts:
+        origins = [o for o in sorted(forecasts) if week_start <= o < week_start + 168][::12]
+        for i, o in enumerate(origins):
+            fc = np.asarray(forecasts[o])  # [N, B, L]
+            district_fc = fc.sum(axis=1)
+            hours = np.arange(o, o + district_fc.shape[1])
+            color = plt.cm.viridis(i / max(1, len(origins) - 1))
+            if district_fc.shape[0] > 1:
+                lo, hi = np.quantile(district_fc, [0.1, 0.9], axis=0)
+                ax.fill_between(hours, lo, hi, color=color, alpha=0.2)
+            ax.plot(hours, np.median(district_fc, axis=0), color=color, lw=1)
+    ax.set(title="District uncontrollable net load: forecasts issued every 12 h", xlabel="hour", ylabel="kWh")
+    ax.legend()
+
+    ax = axes[1, 1]
+    kpis = result["kpis"]
+    names = list(kpis)
+    ax.barh(names, [kpis[n] for n in names], color=["C2" if kpis[n] < 1 else "C3" for n in names])
+    ax.axvline(1.0, color="k", lw=0.8)
+    for i, n in enumerate(names):
+        ax.text(kpis[n], i, f" {kpis[n]:.4f}", va="center")
+    mae = result["forecast"]["effective"].get("mae")
+    ax.set(title=f"KPIs (1 = no battery)   score {kpis['score']:.4f}" + (f", MAE {mae:.3f} kWh" if mae else ""),
+           xlim=(0, max(1.2, max(kpis.values()) * 1.15)))
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

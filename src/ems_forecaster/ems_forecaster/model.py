@@ -1,0 +1,166 @@
+"""The point forecaster: one model per lead, each the equal blend of LightGBM and least squares.
+
+A single global model is trained across buildings (rows = origin x building), on the causal features
+of :mod:`ems_forecaster.features`. After training every booster is rebuilt from its model string, so
+the in-memory model is exactly the one :meth:`NetLoadForecaster.save` writes and ``load`` reads.
+"""
+from __future__ import annotations
+
+import pickle
+from typing import Protocol
+
+import lightgbm as lgb
+import numpy as np
+from tqdm.auto import tqdm
+
+from .features import WINDOW, FeatureBuilder
+
+_FORMAT = "ems_forecaster.NetLoadForecaster/1"
+LGBM_WEIGHT = 0.5
+
+
+class HistoryArrays(Protocol):
+    """What :meth:`NetLoadForecaster.predict` reads: the newest rows, oldest first."""
+
+    load: np.ndarray  # [rows, B]
+    solar: np.ndarray  # [rows, B]
+    exogenous: np.ndarray  # [rows, F]
+
+
+class LinearModel:
+    """Least squares with an intercept on standardised features (numpy lstsq: min-norm, no tuning)."""
+
+    def __init__(self, mean: np.ndarray, scale: np.ndarray, coef: np.ndarray, intercept: float):
+        self.mean, self.scale, self.coef, self.intercept = mean, scale, coef, float(intercept)
+
+    @classmethod
+    def fit(cls, x: np.ndarray, y: np.ndarray) -> "LinearModel":
+        mean = x.mean(axis=0)
+        scale = x.std(axis=0)
+        scale[scale == 0] = 1.0
+        z = np.column_stack([(x - mean) / scale, np.ones(len(x))])
+        solution = np.linalg.lstsq(z, y, rcond=None)[0]
+        return cls(mean, scale, solution[:-1], solution[-1])
+
+    def predict(self, x: np.ndarray) -> np.ndarray:
+        return ((x - self.mean) / self.scale) @ self.coef + self.intercept
+
+    def state(self) -> dict:
+        return {"mean": self.mean, "scale": self.scale, "coef": self.coef, "intercept": self.intercept}
+
+
+class NetLoadForecaster:
+    """Forecasts each building's uncontrollable net load (load - solar) for leads 1..n_leads.
+
+    LightGBM is trained with ``deterministic=True``, a fixed seed and a fixed thread count, so two fits
+    with the same seed and data give identical predictions. Prediction runs single-threaded: online
+    calls predict a handful of rows, where thread start-up would dominate.
+    """
+
+    def __init__(self, n_leads: int, seed: int = 0, n_estimators: int = 300, learning_rate: float = 0.05,
+                 num_leaves: int = 31, min_data_in_leaf: int = 50, feature_fraction: float = 0.8,
+                 num_threads: int = 2):
+        if n_leads < 1:
+            raise ValueError("n_leads: must be >= 1")
+        self.n_leads = int(n_leads)
+        self.seed = int(seed)
+        self.params = {
+            "objective": "regression_l1",  # MAE is the metric that matters downstream
+            "learning_rate": learning_rate,
+            "num_leaves": num_leaves,
+            "min_data_in_leaf": min_data_in_leaf,
+            "feature_fraction": feature_fraction,
+            "num_threads": num_threads,
+            "deterministic": True,
+            "force_row_wise": True,
+            "seed": self.seed,
+            "verbosity": -1,
+        }
+        self.n_estimators = int(n_estimators)
+        self.exogenous_names: tuple[str, ...] | None = None
+        self.boosters: list[lgb.Booster] = []
+        self.linear: list[LinearModel] = []
+
+    # ---------------------------------------------------------------- fit
+    def fit(self, load, solar, exogenous, exogenous_names, progress: bool = True) -> "NetLoadForecaster":
+        """Train on a year of [T, B] load and solar and [T, F] exogenous rows (all origins, all buildings)."""
+        load, solar, exogenous = (np.asarray(a, dtype=float) for a in (load, solar, exogenous))
+        n_rows = load.shape[0]
+        if n_rows < WINDOW + self.n_leads:
+            raise ValueError(f"load: {n_rows} rows, need at least {WINDOW + self.n_leads} to train")
+        self.exogenous_names = tuple(exogenous_names)
+        builder = FeatureBuilder(self.exogenous_names)
+        net = load - solar
+        self.boosters, self.linear = [], []
+        for lead in tqdm(range(1, self.n_leads + 1), desc="forecaster leads", disable=not progress):
+            origins = np.arange(WINDOW, n_rows - lead + 1)
+            x = builder.build(load, solar, exogenous, origins, [lead])[0].reshape(-1, len(builder.names))
+            y = net[origins + lead - 1].reshape(-1)
+            data = lgb.Dataset(x, y, feature_name=list(builder.names), free_raw_data=True)
+            booster = lgb.train(self.params, data, num_boost_round=self.n_estimators)
+            self.boosters.append(lgb.Booster(model_str=booster.model_to_string()))
+            self.linear.append(LinearModel.fit(x, y))
+        self._builder = builder
+        return self
+
+    # ------------------------------------------------------------ predict
+    def predict_features(self, features: np.ndarray) -> np.ndarray:
+        """Blend predictions for a feature array [L, ..., F] (lead i+1 at index i) -> [L, ...]."""
+        self._require_fitted()
+        if features.shape[0] > self.n_leads:
+            raise ValueError(f"n_leads: {features.shape[0]} requested, model trained for {self.n_leads}")
+        out = np.empty(features.shape[:-1])
+        for i, x in enumerate(features):
+            rows = x.reshape(-1, x.shape[-1])
+            tree = self.boosters[i].predict(rows, num_threads=1, validate_features=False)
+            out[i] = (LGBM_WEIGHT * tree + (1.0 - LGBM_WEIGHT) * self.linear[i].predict(rows)).reshape(x.shape[:-1])
+        return out
+
+    def predict(self, history: HistoryArrays, n_leads: int | None = None) -> np.ndarray:
+        """Forecast [B, n_leads] at the origin right after the newest history row (needs WINDOW rows)."""
+        n_leads = self.n_leads if n_leads is None else int(n_leads)
+        rows = history.load.shape[0]
+        x = self._builder.build(history.load, history.solar, history.exogenous, [rows], np.arange(1, n_leads + 1))
+        return self.predict_features(x)[:, 0, :].T
+
+    def predict_origins(self, load, solar, exogenous, origins, n_leads: int | None = None) -> np.ndarray:
+        """Vectorised forecasts [O, B, n_leads] at many origins of full [T, ...] arrays."""
+        n_leads = self.n_leads if n_leads is None else int(n_leads)
+        # One lead at a time keeps the feature array small ([O, B, F] rather than [L, O, B, F]).
+        out = [self.predict_features(self._builder.build(load, solar, exogenous, origins, [lead]))[0]
+               for lead in range(1, n_leads + 1)]
+        return np.stack(out, axis=-1)
+
+    # -------------------------------------------------------- persistence
+    def save(self, path) -> None:
+        self._require_fitted()
+        state = {
+            "format": _FORMAT,
+            "n_leads": self.n_leads,
+            "seed": self.seed,
+            "params": self.params,
+            "n_estimators": self.n_estimators,
+            "exogenous_names": self.exogenous_names,
+            "boosters": [b.model_to_string() for b in self.boosters],
+            "linear": [m.state() for m in self.linear],
+        }
+        with open(path, "wb") as f:
+            pickle.dump(state, f, protocol=pickle.HIGHEST_PROTOCOL)
+
+    @classmethod
+    def load(cls, path) -> "NetLoadForecaster":
+        with open(path, "rb") as f:
+            state = pickle.load(f)
+        if state.get("format") != _FORMAT:
+            raise ValueError(f"path: {path} is not a saved {_FORMAT} model")
+        model = cls(state["n_leads"], seed=state["seed"])
+        model.params, model.n_estimators = state["params"], state["n_estimators"]
+        model.exogenous_names = tuple(state["exogenous_names"])
+        model.boosters = [lgb.Booster(model_str=s) for s in state["boosters"]]
+        model.linear = [LinearModel(**s) for s in state["linear"]]
+        model._builder = FeatureBuilder(model.exogenous_names)
+        return model
+
+    def _require_fitted(self) -> None:
+        if not self.boosters:
+            raise RuntimeError("NetLoadForecaster: call fit() or load() first")

@@ -1,0 +1,60 @@
+"""When the forecaster revises, and what it issues (DESIGN.md section 4). Pure core.
+
+At hours with (k - first_step) % v_f == 0 it issues a forecast with horizon H_F = H + v_f - 1,
+so that the optimiser still has H hours ahead until the next revision.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+
+@dataclasses.dataclass(frozen=True)
+class IssuedForecast:
+    origin_step: int
+    next_origin_step: int
+    point: np.ndarray  # [B, H_F]
+    scenarios: np.ndarray  # [N, B, H_F]
+    weights: np.ndarray  # [N]
+    method: str
+
+    @property
+    def horizon(self) -> int:
+        return self.point.shape[1]
+
+
+class ForecastService:
+    """Feeds observations to a forecaster and issues forecasts on the revision schedule."""
+
+    def __init__(self, forecaster, v_f: int, horizon: int, first_step: int, method: str):
+        if v_f < 1 or horizon < 1:
+            raise ValueError(f"v_f, horizon: must be >= 1, got {v_f}, {horizon}")
+        self.forecaster = forecaster
+        self.v_f = int(v_f)
+        self.horizon = int(horizon)
+        self.first_step = int(first_step)
+        self.method = method
+
+    @property
+    def n_leads(self) -> int:
+        return self.horizon + self.v_f - 1
+
+    def is_revision_step(self, step: int) -> bool:
+        return step >= self.first_step and (step - self.first_step) % self.v_f == 0
+
+    def on_observation(self, step: int, load_kwh, solar_kwh, exogenous_row) -> IssuedForecast | None:
+        """Take hour step-1's data (published at the start of hour ``step``); maybe issue a forecast."""
+        self.forecaster.observe(step - 1, np.asarray(load_kwh, float), np.asarray(solar_kwh, float),
+                                np.asarray(exogenous_row, float))
+        if not self.is_revision_step(step):
+            return None
+        point = np.asarray(self.forecaster.forecast(step, self.n_leads), dtype=float)
+        return IssuedForecast(
+            origin_step=step,
+            next_origin_step=step + self.v_f,
+            point=point,
+            scenarios=point[np.newaxis],
+            weights=np.ones(1),
+            method=self.method,
+        )

@@ -1,0 +1,71 @@
+"""The metrics node: MAE, MAC, ES, SDC and the CityLearn KPIs, published every hour."""
+from __future__ import annotations
+
+import numpy as np
+import rclpy
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from ems_msgs.msg import CommunityObservation, MetricsReport, ScenarioForecast
+
+from .service import MetricsService
+
+
+def qos(latched: bool) -> QoSProfile:
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
+
+
+class MetricsNode(Node):
+    def __init__(self):
+        super().__init__("metrics")
+        p = self.declare_parameters("", [("horizon", 24), ("start_step", 0), ("hours", 8760)])
+        params = {x.name: x.value for x in p}
+        self.service = MetricsService(params["horizon"], end_step=params["start_step"] + params["hours"])
+        self.pub = self.create_publisher(MetricsReport, "/ems/metrics", qos(False))
+        self.create_subscription(CommunityObservation, "/ems/observation", self.on_observation, qos(False))
+        self.create_subscription(ScenarioForecast, "/ems/forecast", self.on_forecast, qos(True))
+
+    def on_observation(self, msg: CommunityObservation) -> None:
+        try:
+            report = self.service.on_observation(msg.step, msg.net_consumption_kwh, msg.non_shiftable_load_kwh,
+                                                 msg.solar_generation_kwh, msg.previous_price_per_kwh,
+                                                 msg.previous_carbon_kg_per_kwh)
+        except ValueError as exc:
+            self.get_logger().error(f"observation {msg.step} rejected: {exc}")
+            report = self.service.report()
+        out = MetricsReport(step=msg.step, names=list(report), values=[float(v) for v in report.values()])
+        out.stamp = msg.stamp
+        self.pub.publish(out)
+
+    def on_forecast(self, msg: ScenarioForecast) -> None:
+        b, h, n = len(msg.building_ids), msg.horizon, msg.n_scenarios
+        try:
+            point = np.asarray(msg.point, float)
+            if point.size != b * h or not np.all(np.isfinite(point)):
+                raise ValueError(f"point: expected {b}*{h} finite values, got {point.size}")
+            scenarios = None
+            if n > 1:
+                scenarios = np.asarray(msg.scenarios, float)
+                if scenarios.size != n * b * h:
+                    raise ValueError(f"scenarios: expected {n}*{b}*{h} values, got {scenarios.size}")
+                scenarios = scenarios.reshape(n, b, h)
+            self.service.on_forecast(msg.origin_step, msg.next_origin_step, point.reshape(b, h), scenarios)
+        except ValueError as exc:
+            self.get_logger().error(f"forecast {msg.origin_step} rejected: {exc}")
+
+
+def main(args=None):
+    rclpy.init(args=args)
+    node = MetricsNode()
+    try:
+        rclpy.spin(node)
+    except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    main()

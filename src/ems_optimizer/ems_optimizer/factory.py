@@ -1,0 +1,32 @@
+"""Build the planner from parameters (shared by the node and the in-process runner)."""
+from __future__ import annotations
+
+from .fhc import FhcProblem
+from .planner import Planner
+
+SWITCHING_WEIGHT = 0.5
+
+
+def as_bool(value) -> bool:
+    if isinstance(value, bool):
+        return value
+    text = str(value).strip().lower()
+    if text in ("true", "1", "yes", "on"):
+        return True
+    if text in ("false", "0", "no", "off"):
+        return False
+    raise ValueError(f"switching_costs: expected true or false, got {value!r}")
+
+
+def make_planner(params: dict, n_buildings: int, n_scenarios: int = 1) -> Planner:
+    v_f, v_o = int(params.get("v_f", 1)), int(params.get("v_o", 1))
+    if v_o > v_f:
+        raise ValueError(f"v_o: {v_o} must be <= v_f ({v_f})")
+    problem = FhcProblem(
+        n_buildings=n_buildings,
+        horizon=int(params.get("horizon", 24)),
+        n_scenarios=n_scenarios,
+        switching_weight=SWITCHING_WEIGHT if as_bool(params.get("switching_costs", True)) else 0.0,
+        solver=str(params.get("solver", "ipopt")),
+    )
+    return Planner(problem, v_o, int(params.get("start_step", 0)) + 1)

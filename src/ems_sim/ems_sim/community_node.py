@@ -1,0 +1,221 @@
+"""The community node: owns /clock, publishes observations, applies plans, records the bag.
+
+Lock-step (DESIGN.md section 4): at each re-plan hour it waits for the plan with that origin (up to
+``plan_timeout_s`` of wall time), then applies the plan book's energy, falling back to the previous
+plan or 0 kWh and recording why. Every /ems topic and /clock goes to an MCAP bag.
+"""
+from __future__ import annotations
+
+import signal
+import threading
+import time
+
+import numpy as np
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message, serialize_message
+from rosgraph_msgs.msg import Clock
+
+from ems_msgs.msg import BatteryPlan, CommunityObservation
+
+from .bag import BagRecorder
+from .community import Community
+from .dataset import load_phase
+from .plan_book import Plan, PlanBook
+
+HOUR_NS = 3_600_000_000_000
+
+
+def qos(latched: bool = False, depth: int = 100) -> QoSProfile:
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE,
+    )
+
+
+def observation_msg(obs, stamp_ns: int) -> CommunityObservation:
+    m = CommunityObservation()
+    m.stamp.sec, m.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
+    m.step = obs.step
+    m.building_ids = list(obs.building_ids)
+    for field in ("non_shiftable_load_kwh", "solar_generation_kwh", "battery_energy_kwh", "net_consumption_kwh",
+                  "soc_kwh", "capacity_kwh", "nominal_power_kw", "efficiency", "price_per_kwh",
+                  "carbon_kg_per_kwh", "exogenous_values"):
+        setattr(m, field, getattr(obs, field).astype(float).tolist())
+    m.price_horizon = len(obs.price_per_kwh)
+    m.previous_price_per_kwh = obs.previous_price_per_kwh
+    m.previous_carbon_kg_per_kwh = obs.previous_carbon_kg_per_kwh
+    m.exogenous_names = list(obs.exogenous_names)
+    m.done = obs.done
+    return m
+
+
+class CommunityNode(Node):
+    def __init__(self):
+        super().__init__("community")
+        p = self.declare_parameters("", [
+            ("phase", "3"), ("buildings", ""), ("start_step", 0), ("hours", 8760), ("v_o", 1),
+            ("horizon", 24), ("plan_timeout_s", 30.0), ("bag_path", ""), ("timeseries_path", ""),
+            ("expected_subscribers", 3), ("discovery_timeout_s", 30.0), ("metrics_drain_s", 10.0),
+        ])
+        self.params = {x.name: x.value for x in p}
+        buildings = [b for b in str(self.params["buildings"]).split(",") if b.strip()] or None
+        data = load_phase(str(self.params["phase"]), buildings)
+        self.community = Community(data, int(self.params["start_step"]), int(self.params["hours"]),
+                                   price_horizon=int(self.params["horizon"]))
+        self.v_o = int(self.params["v_o"])
+        if self.v_o < 1:
+            raise ValueError(f"v_o: must be >= 1, got {self.v_o}")
+        self.book = PlanBook(self.community.n_buildings)
+        self.status = [""] * self.community.hours
+        self.plan_replies: dict[int, str] = {}
+        self.last_metrics_step = -1
+        self.cv = threading.Condition()
+        self.stop_requested = False
+
+        self.clock_pub = self.create_publisher(Clock, "/clock", qos(depth=10))
+        self.obs_pub = self.create_publisher(CommunityObservation, "/ems/observation", qos())
+        self.recorder = BagRecorder(self.params["bag_path"]) if self.params["bag_path"] else None
+        self.create_subscription(BatteryPlan, "/ems/plan", self.on_plan, qos(latched=True), raw=True)
+        if self.recorder:
+            from ems_msgs.msg import MetricsReport, ScenarioForecast
+
+            self.create_subscription(ScenarioForecast, "/ems/forecast",
+                                     lambda raw: self.record("/ems/forecast", raw), qos(latched=True), raw=True)
+            self.create_subscription(MetricsReport, "/ems/metrics", self.on_metrics, qos(), raw=True)
+        self.now_ns = self.community.start * HOUR_NS
+
+    # -- callbacks (executor thread) ---------------------------------------------------------
+    def record(self, topic: str, raw: bytes) -> None:
+        if self.recorder and not self.recorder.closed:
+            self.recorder.write(topic, self.now_ns, raw)
+
+    def on_plan(self, raw: bytes) -> None:
+        self.record("/ems/plan", raw)
+        msg = deserialize_message(raw, BatteryPlan)
+        n = self.community.n_buildings
+        status = msg.status
+        if status == "optimal":
+            try:
+                energy = np.asarray(msg.energy_kwh, float)
+                if energy.size != n * msg.horizon:
+                    raise ValueError(f"energy_kwh: expected {n}*{msg.horizon} values, got {energy.size}")
+                self.book.add(Plan(msg.origin_step, msg.commit_steps, energy.reshape(n, msg.horizon)))
+            except ValueError as exc:
+                status = f"rejected plan: {exc}"
+                self.get_logger().error(f"plan {msg.origin_step}: {status}")
+        with self.cv:
+            self.plan_replies[msg.origin_step] = status
+            self.cv.notify_all()
+
+    def on_metrics(self, raw: bytes) -> None:
+        self.record("/ems/metrics", raw)
+        from ems_msgs.msg import MetricsReport
+
+        with self.cv:
+            self.last_metrics_step = deserialize_message(raw, MetricsReport).step
+            self.cv.notify_all()
+
+    # -- the lock-step loop (main thread) ------------------------------------------------------
+    def publish_hour(self, step: int) -> None:
+        self.now_ns = step * HOUR_NS
+        clock = Clock()
+        clock.clock.sec, clock.clock.nanosec = divmod(self.now_ns, 1_000_000_000)
+        self.clock_pub.publish(clock)
+        obs = observation_msg(self.community.observation(step), self.now_ns)
+        self.obs_pub.publish(obs)
+        if self.recorder:
+            self.recorder.write("/clock", self.now_ns, serialize_message(clock))
+            self.recorder.write("/ems/observation", self.now_ns, serialize_message(obs))
+
+    def wait_for(self, predicate, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        with self.cv:
+            while not predicate() and not self.stop_requested:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self.cv.wait(min(left, 0.5))
+            return predicate()
+
+    def wait_for_graph(self) -> None:
+        want = int(self.params["expected_subscribers"])
+        deadline = time.monotonic() + float(self.params["discovery_timeout_s"])
+        while self.obs_pub.get_subscription_count() < want and time.monotonic() < deadline and not self.stop_requested:
+            time.sleep(0.05)
+        got = self.obs_pub.get_subscription_count()
+        if got < want:
+            self.get_logger().warning(f"starting with {got} of {want} observation subscribers")
+
+    def run(self) -> None:
+        com = self.community
+        self.wait_for_graph()
+        timeout = float(self.params["plan_timeout_s"])
+        for step in range(com.start, com.end):
+            if self.stop_requested:
+                break
+            why = "first hour: no battery energy"
+            energy = np.zeros(com.n_buildings)
+            if step > com.start:
+                self.publish_hour(step)
+                replan = (step - com.first_control_step) % self.v_o == 0
+                reply = None
+                if replan:
+                    self.wait_for(lambda: step in self.plan_replies, timeout)
+                    with self.cv:
+                        reply = self.plan_replies.pop(step, None)
+                        for old in [k for k in self.plan_replies if k < step]:
+                            del self.plan_replies[old]
+                energy, why = self.book.energy_for(step)
+                if replan and reply is None:
+                    why = f"{why} (no plan within {timeout:g} s)"
+                elif replan and reply != "optimal":
+                    why = f"{why} (optimiser: {reply})"
+                if why != "plan":
+                    self.get_logger().warning(f"hour {step}: {why}")
+            com.apply(step, energy)
+            self.status[step - com.start] = why
+        if com.finished:
+            self.publish_hour(com.end)
+            self.wait_for(lambda: self.last_metrics_step >= com.end,
+                          float(self.params["metrics_drain_s"]) if self.recorder else 0.0)
+
+    def finish(self) -> None:
+        if self.recorder:
+            self.recorder.close()
+        path = self.params["timeseries_path"]
+        if path:
+            ts = self.community.timeseries()
+            ts["plan_status"] = np.repeat(np.array(self.status[: self.community.next_step - self.community.start]),
+                                          self.community.n_buildings)
+            ts.to_csv(path, index=False, float_format="%.17g")
+
+
+def main(args=None):
+    rclpy.init(args=args)
+    node = CommunityNode()
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    spinner = threading.Thread(target=executor.spin, daemon=True)
+    spinner.start()
+
+    def stop(*_):
+        node.stop_requested = True
+        with node.cv:
+            node.cv.notify_all()
+
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
+    try:
+        node.run()
+    finally:
+        node.finish()
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    main()
