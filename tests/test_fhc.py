@@ -4,6 +4,7 @@ import pytest
 import scipy.optimize
 import scipy.sparse
 
+from ems_optimizer import fhc
 from ems_optimizer.fhc import FhcProblem
 
 ETA = np.sqrt(0.9)
@@ -106,7 +107,7 @@ def random_instance(rng, B, H, N):
 def assert_feasible(sol, inst, curve, tol=1e-6):
     """The plan is realisable: SOC within [0, C] and each hour's (energy, ΔSOC) pair comes from
     c, d in [0, limit] (c - d = energy, ΔSOC = η c - d / η has exactly one solution in c, d)."""
-    cap, power, eta = inst["capacity"][:, None], inst["nominal_power"][:, None], inst["efficiency"][:, None]
+    cap, power, eta = (inst[k][:, None] for k in ("capacity", "nominal_power", "efficiency"))
     soc = sol.soc_kwh
     assert np.all(soc >= -tol) and np.all(soc <= cap + tol)
     soc_prev = np.hstack([inst["soc0"][:, None], soc[:, :-1]])
@@ -122,7 +123,7 @@ CASES = [(seed, lam, curve) for seed in range(18) for lam, curve in [(0.0, True)
 
 
 @pytest.mark.parametrize("seed,lam,curve", CASES)
-@pytest.mark.parametrize("solver", ["ipopt", "highs"])
+@pytest.mark.parametrize("solver", ["ipopt", "piqp"])
 def test_matches_reference_lp(seed, lam, curve, solver):
     rng = np.random.default_rng(seed)
     B, H, N = int(rng.integers(1, 8)), int(rng.integers(2, 25)), int(rng.integers(1, 6))
@@ -137,7 +138,7 @@ def test_matches_reference_lp(seed, lam, curve, solver):
     assert_feasible(sol, inst, curve)
 
 
-@pytest.mark.parametrize("solver", ["ipopt", "highs"])
+@pytest.mark.parametrize("solver", ["ipopt", "piqp"])
 def test_reuse_matches_fresh_build(solver):
     rng = np.random.default_rng(123)
     B, H, N = 3, 12, 2
@@ -178,3 +179,9 @@ def test_invalid_constructor_arguments():
         FhcProblem(2, solver="osqp")
     with pytest.raises(ValueError, match="switching_weight"):
         FhcProblem(2, switching_weight=-1.0)
+
+
+def test_solver_failure_is_reported_not_raised(monkeypatch):
+    monkeypatch.setitem(fhc._IPOPT_OPTS, "ipopt.max_iter", 1)
+    sol = FhcProblem(7, 24, 1, solver="ipopt").solve(**_good_inputs())
+    assert sol.status == "Maximum_Iterations_Exceeded"

@@ -16,7 +16,7 @@ KEYS = {
     "solver": str, "seed": int, "plan_timeout_s": float, "model_path": str,
 }
 FORECASTS = ("point", "perfect")
-SOLVERS = ("ipopt", "highs")
+SOLVERS = ("ipopt", "piqp")
 
 
 class ConfigError(ValueError):

@@ -65,14 +65,14 @@ def _stop(procs: dict, timeout_s: float = 10.0) -> None:
 
 
 def run_graph_processes(params_file: pathlib.Path, log_dir: pathlib.Path, hours: int, start: int,
-                        progress: bool = True, env: dict | None = None) -> dict:
-    """Start the four nodes, follow /clock, return when the community has finished."""
+                        progress: bool = True, env: dict | None = None, nodes=NODES) -> dict:
+    """Start the nodes (default: all four), follow /clock, return when the community has finished."""
     env = env or graph_env()
     log_dir.mkdir(parents=True, exist_ok=True)
     procs, logs = {}, {}
     t0 = time.perf_counter()
     try:
-        for package, name in NODES:
+        for package, name in nodes:
             logs[name] = open(log_dir / f"{name}.log", "w")
             procs[name] = subprocess.Popen(
                 [executable(package, name), "--ros-args", "--params-file", str(params_file)],

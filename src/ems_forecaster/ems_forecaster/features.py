@@ -62,6 +62,14 @@ def _same_hour_offset(lead: int, days_back: int = 0) -> int:
     return lead - 1 - 24 * days
 
 
+ENERGY_FEATURES = tuple(
+    name for name in FEATURE_NAMES
+    if name.startswith(("net_", "load_", "solar_", "expected_")) and name != "load_mean_168h"
+)
+"""Per-building kWh features; the model divides them (and the target) by ``load_mean_168h``."""
+LEVEL_FEATURE = "load_mean_168h"
+
+
 class FeatureBuilder:
     """Builds the feature matrix for given origins and leads from [rows, building] history arrays.
 

@@ -1,7 +1,9 @@
 """The point forecaster: one model per lead, each the equal blend of LightGBM and least squares.
 
 A single global model is trained across buildings (rows = origin x building), on the causal features
-of :mod:`ems_forecaster.features`. After training every booster is rebuilt from its model string, so
+of :mod:`ems_forecaster.features`. To transfer to buildings of other sizes, the target and every kWh
+feature are divided by the building's own mean load of the past week (``load_mean_168h``, kept raw
+as a feature too), and predictions multiplied back: this lowered out-of-sample MAE at every lead. After training every booster is rebuilt from its model string, so
 the in-memory model is exactly the one :meth:`NetLoadForecaster.save` writes and ``load`` reads.
 """
 from __future__ import annotations
@@ -13,10 +15,11 @@ import lightgbm as lgb
 import numpy as np
 from tqdm.auto import tqdm
 
-from .features import WINDOW, FeatureBuilder
+from .features import ENERGY_FEATURES, LEVEL_FEATURE, WINDOW, FeatureBuilder
 
 _FORMAT = "ems_forecaster.NetLoadForecaster/1"
 LGBM_WEIGHT = 0.5
+MIN_LEVEL_KWH = 0.05  # floor of the normalising level: a building that is nearly idle for a week
 
 
 class HistoryArrays(Protocol):
@@ -54,12 +57,15 @@ class NetLoadForecaster:
 
     LightGBM is trained with ``deterministic=True``, a fixed seed and a fixed thread count, so two fits
     with the same seed and data give identical predictions. Prediction runs single-threaded: online
-    calls predict a handful of rows, where thread start-up would dominate.
+    calls predict a handful of rows, where thread start-up would dominate. Training defaults to one
+    thread too: the result depends on the thread count (so it is fixed), and OpenMP's busy-waiting made
+    2-thread training many times slower whenever another process shared the 2 cores. 150 trees per lead
+    keep an online 24-lead forecast near 3.5 ms (300 trees: 6.8 ms for 0.004 kWh lower lead-1 MAE).
     """
 
-    def __init__(self, n_leads: int, seed: int = 0, n_estimators: int = 300, learning_rate: float = 0.05,
+    def __init__(self, n_leads: int, seed: int = 0, n_estimators: int = 150, learning_rate: float = 0.1,
                  num_leaves: int = 31, min_data_in_leaf: int = 50, feature_fraction: float = 0.8,
-                 num_threads: int = 2):
+                 num_threads: int = 1):
         if n_leads < 1:
             raise ValueError("n_leads: must be >= 1")
         self.n_leads = int(n_leads)
@@ -88,46 +94,65 @@ class NetLoadForecaster:
         n_rows = load.shape[0]
         if n_rows < WINDOW + self.n_leads:
             raise ValueError(f"load: {n_rows} rows, need at least {WINDOW + self.n_leads} to train")
-        self.exogenous_names = tuple(exogenous_names)
-        builder = FeatureBuilder(self.exogenous_names)
+        self._set_builder(exogenous_names)
+        builder = self._builder
         net = load - solar
         self.boosters, self.linear = [], []
         for lead in tqdm(range(1, self.n_leads + 1), desc="forecaster leads", disable=not progress):
             origins = np.arange(WINDOW, n_rows - lead + 1)
             x = builder.build(load, solar, exogenous, origins, [lead])[0].reshape(-1, len(builder.names))
-            y = net[origins + lead - 1].reshape(-1)
+            x, level = self._normalise(x)
+            y = net[origins + lead - 1].reshape(-1) / level
             data = lgb.Dataset(x, y, feature_name=list(builder.names), free_raw_data=True)
             booster = lgb.train(self.params, data, num_boost_round=self.n_estimators)
             self.boosters.append(lgb.Booster(model_str=booster.model_to_string()))
             self.linear.append(LinearModel.fit(x, y))
-        self._builder = builder
         return self
 
     # ------------------------------------------------------------ predict
-    def predict_features(self, features: np.ndarray) -> np.ndarray:
-        """Blend predictions for a feature array [L, ..., F] (lead i+1 at index i) -> [L, ...]."""
+    def predict_features(self, features: np.ndarray, leads) -> np.ndarray:
+        """Blend predictions [L, ...] for features [L, ..., F] of the given leads (1-based)."""
         self._require_fitted()
-        if features.shape[0] > self.n_leads:
-            raise ValueError(f"n_leads: {features.shape[0]} requested, model trained for {self.n_leads}")
+        leads = [int(h) for h in leads]
+        if len(leads) != features.shape[0]:
+            raise ValueError(f"leads: {len(leads)} given for {features.shape[0]} feature blocks")
+        if leads and not 1 <= min(leads) <= max(leads) <= self.n_leads:
+            raise ValueError(f"n_leads: lead {max(leads)} requested, model trained for 1..{self.n_leads}")
         out = np.empty(features.shape[:-1])
-        for i, x in enumerate(features):
+        for i, (lead, x) in enumerate(zip(leads, features)):
             rows = x.reshape(-1, x.shape[-1])
-            tree = self.boosters[i].predict(rows, num_threads=1, validate_features=False)
-            out[i] = (LGBM_WEIGHT * tree + (1.0 - LGBM_WEIGHT) * self.linear[i].predict(rows)).reshape(x.shape[:-1])
+            rows, level = self._normalise(rows)
+            tree = self.boosters[lead - 1].predict(rows, num_threads=1, validate_features=False)
+            blend = LGBM_WEIGHT * tree + (1.0 - LGBM_WEIGHT) * self.linear[lead - 1].predict(rows)
+            out[i] = (blend * level).reshape(x.shape[:-1])
         return out
+
+    def _normalise(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Divide the kWh columns of [rows, F] features by each row's level; returns (x, level)."""
+        level = np.maximum(x[:, self._level_column], MIN_LEVEL_KWH)
+        x = x.copy()
+        x[:, self._energy_columns] /= level[:, None]
+        return x, level
+
+    def _set_builder(self, exogenous_names) -> None:
+        self.exogenous_names = tuple(exogenous_names)
+        self._builder = FeatureBuilder(self.exogenous_names)
+        self._level_column = self._builder.names.index(LEVEL_FEATURE)
+        self._energy_columns = [self._builder.names.index(n) for n in ENERGY_FEATURES]
 
     def predict(self, history: HistoryArrays, n_leads: int | None = None) -> np.ndarray:
         """Forecast [B, n_leads] at the origin right after the newest history row (needs WINDOW rows)."""
         n_leads = self.n_leads if n_leads is None else int(n_leads)
         rows = history.load.shape[0]
-        x = self._builder.build(history.load, history.solar, history.exogenous, [rows], np.arange(1, n_leads + 1))
-        return self.predict_features(x)[:, 0, :].T
+        leads = np.arange(1, n_leads + 1)
+        x = self._builder.build(history.load, history.solar, history.exogenous, [rows], leads)
+        return self.predict_features(x, leads)[:, 0, :].T
 
     def predict_origins(self, load, solar, exogenous, origins, n_leads: int | None = None) -> np.ndarray:
         """Vectorised forecasts [O, B, n_leads] at many origins of full [T, ...] arrays."""
         n_leads = self.n_leads if n_leads is None else int(n_leads)
         # One lead at a time keeps the feature array small ([O, B, F] rather than [L, O, B, F]).
-        out = [self.predict_features(self._builder.build(load, solar, exogenous, origins, [lead]))[0]
+        out = [self.predict_features(self._builder.build(load, solar, exogenous, origins, [lead]), [lead])[0]
                for lead in range(1, n_leads + 1)]
         return np.stack(out, axis=-1)
 
@@ -155,10 +180,9 @@ class NetLoadForecaster:
             raise ValueError(f"path: {path} is not a saved {_FORMAT} model")
         model = cls(state["n_leads"], seed=state["seed"])
         model.params, model.n_estimators = state["params"], state["n_estimators"]
-        model.exogenous_names = tuple(state["exogenous_names"])
+        model._set_builder(state["exogenous_names"])
         model.boosters = [lgb.Booster(model_str=s) for s in state["boosters"]]
         model.linear = [LinearModel(**s) for s in state["linear"]]
-        model._builder = FeatureBuilder(model.exogenous_names)
         return model
 
     def _require_fitted(self) -> None:

@@ -8,7 +8,7 @@ Decision vector x = [c, d, soc, u_p, u_e, u_r] (each flattened row-major from th
   c, d, soc  (B, H)     charge / discharge (building side, kWh per hour), SOC at the end of hour t
   u_p        (N, H)     epigraph of max(0, p_t * sum_b net[s, b, t])
   u_e        (N, B, H)  epigraph of max(0, e_t * net[s, b, t])
-  u_r        (N, H)     epigraph of |sum_b net[s, :, t] - sum_b net[s, :, t-1]|  (only if lambda > 0)
+  u_r        (N, H)     epigraph of |sum_b net[s, :, t] - sum_b net[s, :, t-1]| (if lambda > 0)
 Without switching costs the ramp epigraph is left out: a variable with no cost and no upper
 bound would send an interior-point solver's barrier term to infinity.
 """
@@ -20,7 +20,11 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-SOLVERS = ("ipopt", "highs", "piqp")
+# "piqp" (sparse proximal interior point, via casadi.qpsol) is exact and ~5-10x faster than
+# Ipopt here. Not offered: "osqp" (first order, not exact enough) and "highs", whose QP solver
+# cycles on this problem, printing "dimension mismatch" forever (cf. ERGO-Code/HiGHS#1583).
+SOLVERS = ("ipopt", "piqp")
+_SUCCESS = {"ipopt": "Solve_Succeeded", "piqp": "solved"}
 
 # CityLearn's capacity-power curve [[0, 1], [0.8, 1], [1, 0.2]]: above 80 % SOC the power limit
 # falls linearly to 20 % of nominal, i.e. limit / P = CURVE_A - CURVE_B * SOC / C (and <= 1).
@@ -33,11 +37,12 @@ _IPOPT_OPTS = {
     "error_on_fail": False,
     "ipopt.tol": 1e-10,
     "ipopt.mu_strategy": "adaptive",
-    "ipopt.linear_solver": "mumps",
+    # The problem is a QP: tell Ipopt so it evaluates derivatives once per solve.
+    "ipopt.hessian_constant": "yes",
+    "ipopt.jac_c_constant": "yes",
+    "ipopt.jac_d_constant": "yes",
 }
 _CONIC_OPTS = {
-    "highs": {"highs.output_flag": False, "highs.dual_feasibility_tolerance": 1e-10,
-              "highs.primal_feasibility_tolerance": 1e-10},
     "piqp": {"piqp.eps_abs": 1e-10, "piqp.eps_rel": 1e-12, "piqp.verbose": False},
 }
 
@@ -55,25 +60,33 @@ class FhcSolution:
 
 
 class FhcProblem:
-    """Parametric FHC problem for `n_buildings` batteries, built once and solved many times."""
+    """Parametric FHC problem for `n_buildings` batteries, built once and solved many times.
+
+    `epsilon` weighs the tie-breaking term epsilon * sum(c^2 + d^2) (kWh^-2, against an objective
+    normalised to about 1 per term). The LP's marginal costs are around 1e-3 per kWh, so the
+    default 1e-7 selects one LP optimum without moving the LP objective (exact regularisation);
+    1e-6 already shifted it by up to 4e-7 relative in the tests, 1e-4 by up to 4e-3.
+    """
 
     def __init__(self, n_buildings: int, horizon: int = 24, n_scenarios: int = 1,
-                 switching_weight: float = 0.5, solver: str = "ipopt", epsilon: float = 1e-4,
+                 switching_weight: float = 0.5, solver: str = "ipopt", epsilon: float = 1e-7,
                  power_curve: bool = True):
         if solver not in SOLVERS:
             raise ValueError(f"solver: expected one of {SOLVERS}, got {solver!r}")
         if min(n_buildings, horizon, n_scenarios) < 1:
             raise ValueError("n_buildings, horizon and n_scenarios must be >= 1")
         if not (np.isfinite(switching_weight) and switching_weight >= 0):
-            raise ValueError(f"switching_weight: expected a finite value >= 0, got {switching_weight}")
+            raise ValueError(f"switching_weight: expected a finite value >= 0, "
+                             f"got {switching_weight}")
         if not (np.isfinite(epsilon) and epsilon > 0):
             raise ValueError(f"epsilon: expected a finite value > 0, got {epsilon}")
-        self.n_buildings, self.horizon, self.n_scenarios = B, H, N = n_buildings, horizon, n_scenarios
+        B, H, N = n_buildings, horizon, n_scenarios
+        self.n_buildings, self.horizon, self.n_scenarios = B, H, N
         self.switching_weight = float(switching_weight)
         self.solver, self.epsilon, self.power_curve = solver, float(epsilon), power_curve
         ramp = self.switching_weight > 0
 
-        # Parameter vector; `_pack` fills it in the same order.
+        # Parameter vector, in this order; `solve` fills it from the same names.
         self._p_sizes = {"forecast": N * B * H, "price": H, "carbon": H, "prev": 1, "soc0": B,
                          "eta": B, "power": B, "inv_capacity": B, "k_p": N, "k_e": N, "k_r": N}
         p = ca.SX.sym("p", sum(self._p_sizes.values()))
@@ -107,7 +120,8 @@ class FhcProblem:
             district = ca.sum1(net)
             u_p = parts[3][s * H:(s + 1) * H].T
             u_e = mat(parts[4][s * B * H:(s + 1) * B * H], B, H)
-            g_le += [ca.vec(price * district - u_p), ca.vec((ca.repmat(carbon, B, 1) * net - u_e).T)]
+            g_le += [ca.vec(price * district - u_p),
+                     ca.vec((ca.repmat(carbon, B, 1) * net - u_e).T)]
             f += par["k_p"][s] * ca.sum2(u_p) + par["k_e"][s] * ca.sum1(ca.sum2(u_e))
             if ramp:
                 u_r = parts[5][s * H:(s + 1) * H].T
@@ -125,7 +139,8 @@ class FhcProblem:
         if solver == "ipopt":
             self._solver = ca.nlpsol("fhc", "ipopt", problem, _IPOPT_OPTS)
         else:
-            self._solver = ca.qpsol("fhc", solver, problem, {"print_time": False, "error_on_fail": False, **_CONIC_OPTS[solver]})
+            opts = {"print_time": False, "error_on_fail": False, **_CONIC_OPTS[solver]}
+            self._solver = ca.qpsol("fhc", solver, problem, opts)
 
     def solve(self, soc0, capacity, nominal_power, efficiency, forecast, weights, price, carbon,
               prev_district_net: float) -> FhcSolution:
@@ -170,8 +185,9 @@ class FhcProblem:
         xs = np.asarray(result["x"]).ravel()
         c, d, soc = (xs[k * B * H:(k + 1) * B * H].reshape(B, H) for k in range(3))
         energy = c - d
-        ok = bool(stats.get("success")) and np.all(np.isfinite(xs))
-        status = "optimal" if ok else str(stats.get("return_status", "failed"))
+        status = str(stats.get("return_status", "failed"))
+        if status == _SUCCESS[self.solver]:
+            status = "optimal" if np.all(np.isfinite(xs)) else "non-finite solution"
         terms = lp_terms(forecast + energy, price, carbon, prev)
         objective = float(weights @ (terms[0] / base_p + terms[1] / base_e
                                      + self.switching_weight * terms[2] / base_r))

@@ -198,7 +198,14 @@ def main(args=None):
     node = CommunityNode()
     executor = SingleThreadedExecutor()
     executor.add_node(node)
-    spinner = threading.Thread(target=executor.spin, daemon=True)
+    spinning = threading.Event()
+    spinning.set()
+
+    def spin():
+        while spinning.is_set() and rclpy.ok():
+            executor.spin_once(timeout_sec=0.05)
+
+    spinner = threading.Thread(target=spin, daemon=True)
     spinner.start()
 
     def stop(*_):
@@ -211,6 +218,8 @@ def main(args=None):
     try:
         node.run()
     finally:
+        spinning.clear()
+        spinner.join()
         node.finish()
         executor.shutdown()
         node.destroy_node()

@@ -1,0 +1,43 @@
+"""Train the forecaster on a CityLearn phase and score it out of sample (vectorised, all origins)."""
+from __future__ import annotations
+
+import numpy as np
+from ems_sim.dataset import EXOGENOUS_COLUMNS, load_phase
+
+from .features import WINDOW
+from .model import NetLoadForecaster
+
+
+def train_from_phase(phase: str = "1", buildings=None, n_leads: int = 24, seed: int = 0, path=None,
+                     progress: bool = True, **model_options) -> NetLoadForecaster:
+    """Fit a global model on the buildings of ``phase`` (in-sample: 1); save it to ``path`` if given."""
+    data = load_phase(phase, buildings)
+    model = NetLoadForecaster(n_leads, seed=seed, **model_options)
+    model.fit(data.non_shiftable_load_kwh, data.solar_generation_kwh, data.exogenous, EXOGENOUS_COLUMNS,
+              progress=progress)
+    if path is not None:
+        model.save(path)
+    return model
+
+
+def evaluate(model: NetLoadForecaster, phase: str = "3", buildings=None, n_leads: int | None = None) -> dict:
+    """Out-of-sample MAE (kWh), overall and by lead, over buildings and origins WINDOW .. T-n_leads.
+
+    Every lead is scored on the same origins, so the by-lead values are comparable.
+    """
+    n_leads = model.n_leads if n_leads is None else int(n_leads)
+    data = load_phase(phase, buildings)
+    net = data.uncontrollable_net_load_kwh
+    origins = np.arange(WINDOW, net.shape[0] - n_leads + 1)
+    forecast = model.predict_origins(data.non_shiftable_load_kwh, data.solar_generation_kwh, data.exogenous,
+                                     origins, n_leads)  # [O, B, L]
+    actual = net[origins[:, None] + np.arange(n_leads)].transpose(0, 2, 1)
+    error = np.abs(forecast - actual)
+    return {
+        "phase": data.phase,
+        "buildings": list(data.building_ids),
+        "n_origins": int(origins.size),
+        "mae": float(error.mean()),
+        "mae_by_lead": error.mean(axis=(0, 1)).tolist(),
+        "mae_by_building": dict(zip(data.building_ids, error.mean(axis=(0, 2)).tolist())),
+    }

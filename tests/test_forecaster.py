@@ -1,0 +1,182 @@
+"""Forecaster core: causality, online == vectorised, persistence, determinism, history validation."""
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from ems_forecaster.features import WINDOW, FeatureBuilder
+from ems_forecaster.history import History
+from ems_forecaster.model import NetLoadForecaster
+from ems_forecaster.online import OnlineForecaster, PerfectForecaster
+from ems_forecaster.training import evaluate, train_from_phase
+from ems_sim.dataset import EXOGENOUS_COLUMNS, load_phase
+
+N_LEADS = 3
+SMALL = dict(n_estimators=20, num_leaves=15, min_data_in_leaf=20, num_threads=1)
+TRAIN_ROWS = 1200
+TEST_ROWS = 500
+
+
+def _fit(data, seed=0):
+    return NetLoadForecaster(N_LEADS, seed=seed, **SMALL).fit(
+        data.non_shiftable_load_kwh[:TRAIN_ROWS], data.solar_generation_kwh[:TRAIN_ROWS],
+        data.exogenous[:TRAIN_ROWS], EXOGENOUS_COLUMNS, progress=False)
+
+
+@pytest.fixture(scope="module")
+def model():
+    return _fit(load_phase("1", ["1", "2"]))
+
+
+@pytest.fixture(scope="module")
+def test_data():
+    """Out-of-sample arrays (load, solar, exogenous) of three phase-3 buildings."""
+    data = load_phase("3", ["11", "12", "15"])
+    return (data.non_shiftable_load_kwh[:TEST_ROWS].copy(), data.solar_generation_kwh[:TEST_ROWS].copy(),
+            data.exogenous[:TEST_ROWS].copy())
+
+
+def _run_online(model, arrays, until):
+    """Feed rows 0 .. until-1 to an OnlineForecaster, return it."""
+    load, solar, exogenous = arrays
+    online = OnlineForecaster(model)
+    for step in range(until):
+        online.observe(step, load[step], solar[step], exogenous[step])
+    return online
+
+
+# ------------------------------------------------------------------ causality
+@settings(max_examples=25, deadline=None)
+@given(origin=st.integers(WINDOW, TEST_ROWS - 1), field=st.sampled_from(["load", "solar", "weather", "calendar"]),
+       delay=st.integers(0, 30), seed=st.integers(0, 2**16))
+def test_data_at_or_after_origin_never_changes_the_forecast(model, test_data, origin, field, delay, seed):
+    rng = np.random.default_rng(seed)
+    perturbed = [a.copy() for a in test_data]
+    start = min(origin + delay, TEST_ROWS - 1)
+    if field == "load":
+        perturbed[0][start:] += rng.normal(0, 5, perturbed[0][start:].shape)
+    elif field == "solar":
+        perturbed[1][start:] = rng.uniform(0, 5, perturbed[1][start:].shape)
+    elif field == "weather":  # includes the 6/12/24 h prediction columns
+        perturbed[2][start:, :16] += rng.normal(0, 100, perturbed[2][start:, :16].shape)
+    else:
+        perturbed[2][start:, 16:] = rng.integers(1, 13, perturbed[2][start:, 16:].shape)
+
+    vectorised = model.predict_origins(*test_data, [origin])
+    assert np.array_equal(model.predict_origins(*perturbed, [origin]), vectorised)
+    builder = FeatureBuilder(EXOGENOUS_COLUMNS)
+    assert np.array_equal(builder.build(*perturbed, [origin], [1, 2, 3, 24]),
+                          builder.build(*test_data, [origin], [1, 2, 3, 24]))
+    online = _run_online(model, perturbed, origin).forecast(origin, N_LEADS)
+    np.testing.assert_allclose(online, vectorised[0], rtol=0, atol=1e-12)
+
+
+def test_a_future_offset_is_refused():
+    from ems_forecaster.features import _rows
+    with pytest.raises(ValueError, match="offsets"):
+        _rows(np.array([200]), [0])
+
+
+# ------------------------------------------------------ online == vectorised
+def test_online_features_and_predictions_equal_the_vectorised_ones(model, test_data):
+    origins = np.arange(WINDOW, TEST_ROWS, 17)
+    vectorised = model.predict_origins(*test_data, origins)  # [O, B, L]
+    builder = FeatureBuilder(EXOGENOUS_COLUMNS)
+    full_features = builder.build(*test_data, origins, np.arange(1, N_LEADS + 1))
+    load, solar, exogenous = test_data
+    online = OnlineForecaster(model)
+    checked = 0
+    for step in range(origins[-1]):
+        online.observe(step, load[step], solar[step], exogenous[step])
+        if step + 1 in origins:
+            i = int(np.flatnonzero(origins == step + 1)[0])
+            window = online.history.padded(WINDOW)
+            features = builder.build(window.load, window.solar, window.exogenous, [WINDOW], np.arange(1, N_LEADS + 1))
+            np.testing.assert_allclose(features[:, 0], full_features[:, i], rtol=0, atol=1e-12)
+            np.testing.assert_allclose(online.forecast(step + 1, N_LEADS), vectorised[i], rtol=0, atol=1e-12)
+            checked += 1
+    assert checked == origins.size
+
+
+def test_shorter_requests_are_served_and_longer_refused(model, test_data):
+    online = _run_online(model, test_data, 300)
+    full = online.forecast(300, N_LEADS)
+    np.testing.assert_array_equal(online.forecast(300, 1), full[:, :1])
+    with pytest.raises(ValueError, match="n_leads"):
+        online.forecast(300, N_LEADS + 1)
+
+
+def test_forecast_origin_must_follow_the_last_observation(model, test_data):
+    online = _run_online(model, test_data, 200)
+    with pytest.raises(ValueError, match="origin"):
+        online.forecast(201, N_LEADS)
+    with pytest.raises(ValueError, match="origin"):
+        OnlineForecaster(model).forecast(0, N_LEADS)
+
+
+def test_cold_start_forecasts_from_the_first_observation(model, test_data):
+    for hours in (1, 5, 30, WINDOW - 1):
+        forecast = _run_online(model, test_data, hours).forecast(hours, N_LEADS)
+        assert forecast.shape == (3, N_LEADS) and np.all(np.isfinite(forecast))
+
+
+# ------------------------------------------------------ persistence, determinism
+def test_save_load_round_trip_is_exact(model, test_data, tmp_path):
+    model.save(tmp_path / "model.pkl")
+    loaded = NetLoadForecaster.load(tmp_path / "model.pkl")
+    origins = np.arange(WINDOW, TEST_ROWS, 5)
+    np.testing.assert_array_equal(loaded.predict_origins(*test_data, origins), model.predict_origins(*test_data, origins))
+
+
+def test_same_seed_gives_identical_predictions(model, test_data):
+    again = _fit(load_phase("1", ["1", "2"]), seed=0)
+    origins = np.arange(WINDOW, TEST_ROWS, 5)
+    np.testing.assert_array_equal(again.predict_origins(*test_data, origins), model.predict_origins(*test_data, origins))
+
+
+def test_train_and_evaluate_on_phases(tmp_path):
+    model = train_from_phase("1", ["1"], n_leads=1, seed=0, path=tmp_path / "m.pkl", progress=False, **SMALL)
+    report = evaluate(NetLoadForecaster.load(tmp_path / "m.pkl"), "3", ["11", "12"])
+    assert model.n_leads == 1 and len(report["mae_by_lead"]) == 1
+    assert 0 < report["mae"] < 1.0 and report["n_origins"] == 8760 - WINDOW
+
+
+# ------------------------------------------------------------------- history
+def test_history_errors_name_the_field():
+    history = History(2, EXOGENOUS_COLUMNS, window=4)
+    row = np.ones(len(EXOGENOUS_COLUMNS))
+    with pytest.raises(ValueError, match="load_b"):
+        history.append(0, [1.0, np.nan], [0.0, 0.0], row)
+    with pytest.raises(ValueError, match="solar_b"):
+        history.append(0, [1.0, 1.0], [0.0], row)
+    with pytest.raises(ValueError, match="exogenous_row"):
+        history.append(0, [1.0, 1.0], [0.0, 0.0], np.append(row[:-1], np.inf))
+    with pytest.raises(ValueError, match="exogenous_row"):
+        history.append(0, [1.0, 1.0], [0.0, 0.0], row[:-1])
+    history.append(7, [1.0, 1.0], [0.0, 0.0], row)
+    with pytest.raises(ValueError, match="step"):
+        history.append(9, [1.0, 1.0], [0.0, 0.0], row)
+    assert history.n_rows == 1 and history.last_step == 7
+
+
+def test_history_is_bounded_and_pads_by_whole_days():
+    history = History(1, ["x"], window=30)
+    for step in range(40):
+        history.append(step, [step], [0.0], [step % 24])
+    assert history.n_rows == 30
+    np.testing.assert_array_equal(history.arrays().load[:, 0], np.arange(10, 40))
+
+    short = History(1, ["hour"], window=100)
+    for step in range(50):
+        short.append(step, [step], [0.0], [step % 24])
+    padded = short.padded(100)
+    np.testing.assert_array_equal(padded.load[-50:, 0], np.arange(50))
+    # Hour of day continues backwards through the padding.
+    np.testing.assert_array_equal(padded.exogenous[:, 0], np.mod(np.arange(-50, 50), 24))
+
+
+# ------------------------------------------------------------------- perfect
+def test_perfect_forecaster_returns_the_real_future_and_wraps():
+    net = load_phase("3").uncontrollable_net_load_kwh
+    perfect = PerfectForecaster(net)
+    np.testing.assert_array_equal(perfect.forecast(100, 24), net[100:124].T)
+    np.testing.assert_array_equal(perfect.forecast(8750, 24), np.concatenate([net[8750:], net[:14]]).T)

@@ -1,0 +1,108 @@
+"""The closed loop through real node processes and DDS: equal to in-process, robust to bad input."""
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pandas as pd
+import pytest
+import yaml
+from rosbags.rosbag2 import Reader
+
+pytestmark = pytest.mark.graph
+
+WINDOW = ["--set", "start_step=2000", "--set", "hours=72"]
+
+
+def ems(*args, check=True, timeout=600):
+    proc = subprocess.run([sys.executable, "-m", "ems_bringup.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, env={**os.environ, "PYTHONPATH": os.environ.get("PYTHONPATH", "")})
+    if check and proc.returncode != 0:
+        raise AssertionError(f"ems {' '.join(args)} failed:\n{proc.stdout}\n{proc.stderr}")
+    return proc
+
+
+@pytest.fixture(scope="module")
+def small_model(tmp_path_factory):
+    """A small real model (few trees) so the graph test does not wait for the full training."""
+    from ems_forecaster.model import NetLoadForecaster
+    from ems_sim.dataset import EXOGENOUS_COLUMNS, load_phase
+
+    data = load_phase("1")
+    model = NetLoadForecaster(24, seed=0, n_estimators=20)
+    model.fit(data.non_shiftable_load_kwh[:3000], data.solar_generation_kwh[:3000], data.exogenous[:3000],
+              EXOGENOUS_COLUMNS, progress=False)
+    path = tmp_path_factory.mktemp("model") / "small.pkl"
+    model.save(path)
+    return path
+
+
+@pytest.mark.parametrize("forecast", ["perfect", "point"])
+def test_graph_equals_inproc_on_72_hours(tmp_path, forecast, small_model):
+    extra = ["--set", f"forecast={forecast}", "--set", f"model_path={small_model}"]
+    ems("run", "--mode", "graph", "--out", str(tmp_path / "graph"), "--quiet", *WINDOW, *extra)
+    ems("run", "--mode", "inproc", "--out", str(tmp_path / "inproc"), "--quiet", *WINDOW, *extra)
+    g = pd.read_csv(tmp_path / "graph" / "timeseries.csv")
+    i = pd.read_csv(tmp_path / "inproc" / "timeseries.csv")
+    assert len(g) == 72 * 7
+    assert (g.plan_status.iloc[7:] == "plan").all(), g.plan_status.value_counts()
+    np.testing.assert_array_equal(g.requested_energy_kwh, i.requested_energy_kwh)  # identical plans
+    np.testing.assert_array_equal(g.soc_kwh, i.soc_kwh)
+    assert np.abs(g.battery_energy_kwh).sum() > 1.0  # the batteries were really used
+
+    kg = json.loads((tmp_path / "graph" / "kpis.json").read_text())
+    ki = json.loads((tmp_path / "inproc" / "kpis.json").read_text())
+    assert kg["kpis"] == ki["kpis"]
+    assert kg["kpis"]["score"] < 1.0
+    assert kg["forecast"]["effective"]["mae"] == pytest.approx(ki["forecast"]["effective"]["mae"], rel=1e-9)
+    if forecast == "perfect":
+        assert kg["forecast"]["effective"]["mae"] == pytest.approx(0.0, abs=1e-12)
+
+    counts = kg["timings"]["bag_messages"]
+    assert counts["/ems/observation"] == 72 and counts["/clock"] == 72
+    assert counts["/ems/plan"] == 71 and counts["/ems/forecast"] == 71
+    assert counts["/ems/metrics"] == 72
+    assert (tmp_path / "graph" / "report.png").stat().st_size > 10_000
+    saved = yaml.safe_load((tmp_path / "graph" / "config.yaml").read_text())["/**"]["ros__parameters"]
+    assert saved["forecast"] == forecast and saved["hours"] == 72
+
+
+def test_missing_optimizer_falls_back_and_keeps_the_bag(tmp_path):
+    """No optimiser in the graph: every hour times out to 0 kWh, the community runs on, the bag is whole."""
+    from ems_bringup.config import load_config
+    from ems_bringup.graph import NODES, run_graph_processes, write_node_params
+
+    cfg = load_config(None, {"forecast": "perfect", "start_step": 100, "hours": 6, "plan_timeout_s": 0.3})
+    bag = tmp_path / "bag"
+    params = write_node_params(tmp_path, {**cfg, "bag_path": str(bag), "timeseries_path": str(tmp_path / "ts.csv"),
+                                          "expected_subscribers": 2, "discovery_timeout_s": 10.0})
+    nodes = [n for n in NODES if n[1] != "optimizer_node"]
+    run_graph_processes(params, tmp_path / "logs", 6, 100, progress=False, nodes=nodes)
+    ts = pd.read_csv(tmp_path / "ts.csv")
+    controlled = ts[ts.step > 100]
+    assert (controlled.requested_energy_kwh == 0).all()
+    assert controlled.plan_status.str.contains("no plan within 0.3 s").all()
+    with Reader(bag) as reader:
+        topics = [c.topic for c, _, _ in reader.messages()]
+    assert topics.count("/ems/observation") == 6 and topics.count("/ems/metrics") == 6
+    assert "hour 101: fallback" in (tmp_path / "logs" / "community_node.log").read_text()
+
+
+def test_config_errors_name_the_key(tmp_path):
+    for args, needle in [
+        (["--set", "phase=9"], "phase"),
+        (["--set", "buildings=11,4"], "Building_4"),
+        (["--set", "v_o=3", "--set", "v_f=2"], "v_o"),
+        (["--set", "hours=abc"], "hours: expected int"),
+        (["--set", "colour=blue"], "colour: unknown key"),
+        (["--set", "forecast=crystal_ball"], "forecast"),
+    ]:
+        proc = ems("run", "--out", str(tmp_path / "x"), *args, check=False)
+        assert proc.returncode == 2 and needle in proc.stderr, (args, proc.stderr)
+    broken = tmp_path / "broken.yaml"
+    broken.write_text("/**:\n  ros__parameters: [1, 2\n")
+    proc = ems("run", "--config", str(broken), "--out", str(tmp_path / "y"), check=False)
+    assert proc.returncode == 2 and "not valid YAML" in proc.stderr
