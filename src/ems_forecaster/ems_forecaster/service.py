@@ -49,7 +49,7 @@ class ForecastService:
                                 np.asarray(exogenous_row, float))
         if not self.is_revision_step(step):
             return None
-        point = np.asarray(self.forecaster.forecast(step, self.n_leads), dtype=float)
+        point = np.ascontiguousarray(self.forecaster.forecast(step, self.n_leads), dtype=float)
         return IssuedForecast(
             origin_step=step,
             next_origin_step=step + self.v_f,

@@ -204,7 +204,9 @@ def lp_terms(net: np.ndarray, price: np.ndarray, carbon: np.ndarray, prev_distri
 
 
 def _array(name, value, shape):
-    a = np.asarray(value, dtype=float)
+    # C order always: numpy's sums depend on memory layout in the last bits, and the solver
+    # magnifies those bits, so equal inputs must also be laid out alike (graph == inproc).
+    a = np.array(value, dtype=float, order="C")
     if a.shape != shape:
         raise ValueError(f"{name}: expected shape {shape}, got {a.shape}")
     if not np.all(np.isfinite(a)):
