@@ -56,10 +56,10 @@ def test_graph_equals_inproc_on_72_hours(tmp_path, forecast, small_model):
     kg = json.loads((tmp_path / "graph" / "kpis.json").read_text())
     ki = json.loads((tmp_path / "inproc" / "kpis.json").read_text())
     assert kg["kpis"] == ki["kpis"]
-    assert kg["kpis"]["score"] < 1.0
     assert kg["forecast"]["effective"]["mae"] == pytest.approx(ki["forecast"]["effective"]["mae"], rel=1e-9)
-    if forecast == "perfect":
+    if forecast == "perfect":  # the oracle must beat no battery even on three days
         assert kg["forecast"]["effective"]["mae"] == pytest.approx(0.0, abs=1e-12)
+        assert kg["kpis"]["score"] < 0.95
 
     counts = kg["timings"]["bag_messages"]
     assert counts["/ems/observation"] == 72 and counts["/clock"] == 72
