@@ -106,3 +106,62 @@ def test_config_errors_name_the_key(tmp_path):
     broken.write_text("/**:\n  ros__parameters: [1, 2\n")
     proc = ems("run", "--config", str(broken), "--out", str(tmp_path / "y"), check=False)
     assert proc.returncode == 2 and "not valid YAML" in proc.stderr
+
+
+def test_bad_plans_are_rejected_and_the_run_goes_on(tmp_path, monkeypatch):
+    """A rogue optimiser sends plans of the wrong length and with NaN: each is rejected by name,
+    the community falls back to 0 kWh at once (no timeout), and the bag keeps every hour."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+
+    from ems_bringup.config import load_config
+    from ems_bringup.graph import NODES, graph_env, run_graph_processes, write_node_params
+    from ems_msgs.msg import BatteryPlan, CommunityObservation
+    from ems_sim.community_node import qos
+
+    env = graph_env()
+    monkeypatch.setenv("ROS_DOMAIN_ID", env["ROS_DOMAIN_ID"])
+    cfg = load_config(None, {"forecast": "perfect", "start_step": 300, "hours": 6, "plan_timeout_s": 20.0})
+    bag = tmp_path / "bag"
+    params = write_node_params(tmp_path, {**cfg, "bag_path": str(bag), "timeseries_path": str(tmp_path / "ts.csv")})
+
+    context = rclpy.context.Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node("rogue_optimizer", context=context)
+    pub = node.create_publisher(BatteryPlan, "/ems/plan", qos(latched=True))
+
+    def on_obs(msg):
+        if msg.done:
+            return
+        n = 7 * 24 if msg.step % 2 == 0 else 3
+        energy = [float("nan")] * n if msg.step % 2 == 0 else [1.0] * n
+        pub.publish(BatteryPlan(origin_step=msg.step, horizon=24, commit_steps=1, status="optimal",
+                                building_ids=list(msg.building_ids), energy_kwh=energy))
+
+    node.create_subscription(CommunityObservation, "/ems/observation", on_obs, qos())
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    stop = threading.Event()
+    spinner = threading.Thread(target=lambda: [executor.spin_once(0.05) for _ in iter(stop.is_set, True)])
+    spinner.start()
+    try:
+        t0 = time.monotonic()
+        run_graph_processes(params, tmp_path / "logs", 6, 300, progress=False, env=env,
+                            nodes=[n for n in NODES if n[1] != "optimizer_node"])
+        assert time.monotonic() - t0 < 20.0  # no hour waited for the 20 s timeout
+    finally:
+        stop.set()
+        spinner.join()
+        executor.shutdown()
+        node.destroy_node()
+        context.try_shutdown()
+
+    ts = pd.read_csv(tmp_path / "ts.csv")
+    controlled = ts[ts.step > 300]
+    assert (controlled.requested_energy_kwh == 0).all()
+    status = controlled.groupby("step").plan_status.first()
+    assert status[status.index % 2 == 0].str.contains("rejected plan: energy_kwh: non-finite").all()
+    assert status[status.index % 2 == 1].str.contains("rejected plan: energy_kwh: expected 7\\*24").all()
+    with Reader(bag) as reader:
+        topics = [c.topic for c, _, _ in reader.messages()]
+    assert topics.count("/ems/observation") == 6 and topics.count("/ems/plan") == 5

@@ -1,0 +1,86 @@
+"""Planner and forecast service: the commitment protocol of DESIGN.md section 4, and input checks."""
+import numpy as np
+import pytest
+
+from ems_forecaster.online import PerfectForecaster
+from ems_forecaster.service import ForecastService
+from ems_msgs.msg import CommunityObservation, ScenarioForecast
+from ems_optimizer.fhc import FhcProblem
+from ems_optimizer.optimizer_node import effective_forecast
+from ems_optimizer.planner import EffectiveForecast, Planner, PlanningState
+
+B, H = 2, 4
+
+
+def state(step, **changes):
+    values = dict(step=step, soc_kwh=np.full(B, 1.0), capacity_kwh=np.full(B, 6.4), nominal_power_kw=np.full(B, 5.0),
+                  efficiency=np.full(B, 0.9), price_per_kwh=np.linspace(0.2, 0.5, 24),
+                  carbon_kg_per_kwh=np.full(24, 0.3), net_consumption_kwh=np.array([1.0, -0.5]))
+    values.update(changes)
+    return CommunityObservation(**{k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in values.items()})
+
+
+def forecast(origin, v_f, value=1.0):
+    scen = np.full((1, B, H + v_f - 1), value) + np.arange(H + v_f - 1)
+    return EffectiveForecast(origin, origin + v_f, scen, np.ones(1))
+
+
+def test_replans_on_schedule_with_the_effective_forecast():
+    planner = Planner(FhcProblem(B, H, 1, 0.5), v_o=2, first_step=10)
+    assert planner.on_state(PlanningState.from_observation(state(10))) is None  # waits for the forecast
+    plan = planner.on_forecast(forecast(10, v_f=4))
+    assert plan.origin_step == 10 and plan.forecast_origin_step == 10 and plan.ok
+    assert plan.energy_kwh.shape == (B, H) and plan.commit_steps == 2
+    assert planner.on_state(PlanningState.from_observation(state(11))) is None  # not a re-plan hour
+    plan = planner.on_state(PlanningState.from_observation(state(12)))  # reuses forecast 10, leads 2..5
+    assert plan.forecast_origin_step == 10
+    assert planner.effective_forecast(14) is None  # forecast 10 is due for revision at 14
+
+
+def test_effective_forecast_slices_the_leads():
+    problem = FhcProblem(B, H, 1, 0.5)
+    seen = []
+    real = problem.solve
+    problem.solve = lambda **kw: (seen.append(kw["forecast"]), real(**kw))[1]
+    planner = Planner(problem, v_o=1, first_step=0)
+    planner.on_forecast(forecast(0, v_f=3))
+    planner.on_state(PlanningState.from_observation(state(2)))
+    np.testing.assert_array_equal(seen[0][0, 0], [3.0, 4.0, 5.0, 6.0])  # leads 2..5 of origin 0
+
+
+def test_bad_observation_and_forecast_name_the_field():
+    with pytest.raises(ValueError, match="soc_kwh: non-finite"):
+        PlanningState.from_observation(state(0, soc_kwh=np.array([np.nan, 1.0])))
+    with pytest.raises(ValueError, match="capacity_kwh: expected 2 values"):
+        PlanningState.from_observation(state(0, capacity_kwh=np.array([6.4])))
+    planner = Planner(FhcProblem(B, H, 1, 0.5), v_o=1, first_step=0)
+    with pytest.raises(ValueError, match="price_per_kwh: 3 hours, need 4"):
+        planner.on_state(PlanningState.from_observation(state(0, price_per_kwh=np.ones(3))))
+    msg = ScenarioForecast(origin_step=0, horizon=H, next_origin_step=1, n_scenarios=1, building_ids=["a", "b"],
+                           scenarios=[1.0] * (B * H - 1), weights=[1.0])
+    with pytest.raises(ValueError, match="scenarios: expected 1\\*2\\*4 values, got 7"):
+        effective_forecast(msg)
+    msg.scenarios = [float("nan")] * (B * H)
+    with pytest.raises(ValueError, match="scenarios: non-finite"):
+        effective_forecast(msg)
+
+
+def test_solver_failure_is_a_status_not_an_exception(monkeypatch):
+    from ems_optimizer import fhc
+
+    monkeypatch.setitem(fhc._IPOPT_OPTS, "ipopt.max_iter", 1)
+    planner = Planner(FhcProblem(B, H, 1, 0.5), v_o=1, first_step=0)
+    planner.on_forecast(forecast(0, v_f=1))
+    plan = planner.on_state(PlanningState.from_observation(state(0)))
+    assert not plan.ok and plan.status == "Maximum_Iterations_Exceeded" and plan.energy_kwh.size == 0
+
+
+def test_forecast_service_revises_every_v_f_hours():
+    net = np.arange(100.0)[:, None] * np.ones(B)
+    service = ForecastService(PerfectForecaster(net), v_f=3, horizon=H, first_step=5, method="perfect")
+    issued = {k: service.on_observation(k, np.zeros(B), np.zeros(B), np.zeros(20)) for k in range(5, 12)}
+    assert [k for k, f in issued.items() if f is not None] == [5, 8, 11]
+    f = issued[8]
+    assert f.horizon == H + 2 and f.next_origin_step == 11
+    np.testing.assert_array_equal(f.point[0], np.arange(8.0, 14.0))
+    assert f.scenarios.shape == (1, B, H + 2) and f.weights.tolist() == [1.0]
