@@ -37,6 +37,8 @@ _IPOPT_OPTS = {
     "error_on_fail": False,
     "ipopt.tol": 1e-10,
     "ipopt.mu_strategy": "adaptive",
+    # Mehrotra's predictor-corrector (for convex problems): ~19 instead of ~26 iterations here.
+    "ipopt.mehrotra_algorithm": "yes",
     # The problem is a QP: tell Ipopt so it evaluates derivatives once per solve.
     "ipopt.hessian_constant": "yes",
     "ipopt.jac_c_constant": "yes",
