@@ -16,4 +16,5 @@
     solver: "ipopt"            # CasADi solver plugin
     seed: 0
     plan_timeout_s: 30.0       # lock-step wait for a plan before the fallback [s wall]
+    model_efficiency: 0.9110434  # one-way efficiency the FHC plans with (sqrt 0.83); 0 = from the community
     model_path: ""             # trained forecaster; empty = the default under models/

@@ -27,8 +27,7 @@ def _run(args) -> int:
         from .inproc import run_inproc
 
         res = run_inproc(cfg, progress=not args.quiet)
-        forecasts = None
-        result = write_outputs(out, cfg, res["timeseries"], res["metrics"], res["timings"], "inproc", forecasts)
+        result = write_outputs(out, cfg, res["timeseries"], res["metrics"], res["timings"], "inproc", res["forecasts"])
     else:
         import pandas as pd
 
@@ -49,6 +48,24 @@ def _run(args) -> int:
     print(json.dumps({"score": k["score"], "cost": k["cost"], "carbon": k["carbon"], "grid": k["grid"],
                       "mae": result["forecast"]["effective"].get("mae"),
                       "wall_s": round(result["timings"]["wall_s"], 1), "out": str(out)}))
+    return 0
+
+
+def _report(args) -> int:
+    """Redraw a run folder's figures from its timeseries.csv, kpis.json and (if there) bag."""
+    import pandas as pd
+
+    from .report import plot_report
+
+    out = pathlib.Path(args.dir)
+    result = json.loads((out / "kpis.json").read_text())
+    forecasts = None
+    if (out / "bag" / "metadata.yaml").exists():
+        from .bag_summary import read_run_bag
+
+        forecasts = read_run_bag(out / "bag")["forecasts"]
+    plot_report(out / "report.png", pd.read_csv(out / "timeseries.csv"), result, forecasts)
+    print(out / "report.png")
     return 0
 
 
@@ -74,6 +91,9 @@ def main(argv=None) -> int:
     run.add_argument("--out", required=True)
     run.add_argument("--quiet", action="store_true", help="no progress bars")
     run.set_defaults(func=_run)
+    report = sub.add_parser("report", help="redraw report.png of a run folder")
+    report.add_argument("dir")
+    report.set_defaults(func=_report)
     train = sub.add_parser("train", help="fit the global forecaster on buildings 1-5 and evaluate on 11-17")
     train.add_argument("--leads", type=int, default=24)
     train.add_argument("--seed", type=int, default=0)

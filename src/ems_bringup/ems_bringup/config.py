@@ -13,7 +13,7 @@ import yaml
 KEYS = {
     "phase": str, "buildings": str, "start_step": int, "hours": int, "v_f": int, "v_o": int,
     "horizon": int, "forecast": str, "generator": str, "n_scenarios": int, "switching_costs": bool,
-    "solver": str, "seed": int, "plan_timeout_s": float, "model_path": str,
+    "solver": str, "seed": int, "plan_timeout_s": float, "model_efficiency": float, "model_path": str,
 }
 FORECASTS = ("point", "perfect")
 SOLVERS = ("ipopt", "piqp")

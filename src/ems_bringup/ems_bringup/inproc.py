@@ -30,6 +30,7 @@ def run_inproc(cfg: dict, progress: bool = True) -> dict:
     metrics = MetricsService(cfg["horizon"], end_step=com.end)
     book = PlanBook(com.n_buildings)
     plans, status, solve_times, report = [], ["first hour: no battery energy"], [], {}
+    fan = {}  # forecasts issued every 12 h, for the report's fan chart
 
     t0 = time.perf_counter()
     com.apply(com.start, np.zeros(com.n_buildings))
@@ -43,6 +44,8 @@ def run_inproc(cfg: dict, progress: bool = True) -> dict:
         new_plans = []
         fc = forecasts.on_observation(step, obs.non_shiftable_load_kwh, obs.solar_generation_kwh, obs.exogenous_values)
         if fc is not None:
+            if (fc.origin_step - com.start) % 12 == 0:
+                fan[fc.origin_step] = fc.scenarios
             metrics.on_forecast(fc.origin_step, fc.next_origin_step, fc.point,
                                 fc.scenarios if fc.scenarios.shape[0] > 1 else None)
             new_plans.append(planner.on_forecast(
@@ -63,5 +66,5 @@ def run_inproc(cfg: dict, progress: bool = True) -> dict:
     wall = time.perf_counter() - t0
     ts = com.timeseries()
     ts["plan_status"] = np.repeat(np.array(status), com.n_buildings)
-    return {"timeseries": ts, "metrics": report, "plans": plans,
+    return {"timeseries": ts, "metrics": report, "plans": plans, "forecasts": fan,
             "timings": {"wall_s": wall, "solve_s": float(np.sum(solve_times)), "n_solves": len(solve_times)}}

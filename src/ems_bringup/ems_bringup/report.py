@@ -25,14 +25,15 @@ def plot_report(path, ts, result, forecasts: dict | None = None, week_start: int
 
     ax = axes[0, 1]
     soc = ts.pivot(index="step", columns="building_id", values="soc_kwh")
-    soc.loc[week_start:week_start + 167].plot(ax=ax, legend=False, lw=1)
+    soc.loc[week_start:week_start + 167].plot(ax=ax, lw=1)
+    ax.legend(fontsize=7, ncol=4, loc="upper right")
     ax.set(title="State of charge per building (same week)", xlabel="hour", ylabel="kWh")
 
     ax = axes[1, 0]
     actual = (ts.groupby("step")["net_consumption_no_battery_kwh"].sum())
     ax.plot(actual.loc[week_start:week_start + 167], color="k", lw=1.5, label="actual")
     if forecasts:
-        origins = [o for o in sorted(forecasts) if week_start <= o < week_start + 168][::12]
+        origins = [o for o in sorted(forecasts) if week_start <= o < week_start + 168 and (o - week_start) % 12 == 0]
         for i, o in enumerate(origins):
             fc = np.asarray(forecasts[o])  # [N, B, L]
             district_fc = fc.sum(axis=1)

@@ -3,9 +3,13 @@
 An observation published at the start of hour k carries hour k-1: it feeds the KPIs and the
 actuals. A forecast issued at origin o is scored as issued, and is also the *effective* forecast of
 hours o .. next_origin-1 (leads k-o .. k-o+H-1 at hour k, DESIGN.md section 4).
+In a graph, a forecast may reach this node after the observation carrying its first target hour
+(two publishers, no order between them): recent actuals are kept and replayed to late forecasts,
+so the result does not depend on arrival order.
 """
 from __future__ import annotations
 
+import collections
 import math
 
 import numpy as np
@@ -21,6 +25,7 @@ class MetricsService:
         self.effective = ForecastTracker(end_step=end_step)
         self.issued = ForecastTracker(end_step=end_step)
         self.last_step = None
+        self.recent_actuals = collections.deque(maxlen=2 * self.horizon)  # (step, actual[B])
 
     def on_observation(self, step, net_kwh, load_kwh, solar_kwh, previous_price, previous_carbon) -> dict:
         net = np.asarray(net_kwh, float)
@@ -29,6 +34,7 @@ class MetricsService:
             raise ValueError("net_consumption_kwh, non_shiftable_load_kwh, solar_generation_kwh: "
                              "must be finite and of one length")
         self.kpis.update(net, uncontrollable, previous_price, previous_carbon)
+        self.recent_actuals.append((step - 1, uncontrollable))
         self.effective.observe_actual(step - 1, uncontrollable)
         self.issued.observe_actual(step - 1, uncontrollable)
         self.last_step = step
@@ -41,6 +47,10 @@ class MetricsService:
             lead = k - origin_step
             window = slice(lead, lead + self.horizon)
             self.effective.add_forecast(k, point[:, window], None if scenarios is None else scenarios[:, :, window])
+        for step, actual in self.recent_actuals:  # hours that arrived before this forecast
+            if step >= origin_step:
+                self.issued.observe_actual(step, actual)
+                self.effective.observe_actual(step, actual)
 
     def report(self) -> dict:
         """Flat name -> value of everything known so far (NaN-free: unknown metrics are left out)."""

@@ -5,6 +5,9 @@ from .fhc import FhcProblem
 from .planner import Planner
 
 SWITCHING_WEIGHT = 0.5
+# CityLearn's battery charges and discharges at 0.83 round-trip below 30 % of its power rating,
+# where ~95 % of the hours of a run fall: plan with that one-way efficiency, sqrt(0.83).
+DEFAULT_MODEL_EFFICIENCY = 0.83 ** 0.5
 
 
 def as_bool(value) -> bool:
@@ -29,4 +32,5 @@ def make_planner(params: dict, n_buildings: int, n_scenarios: int = 1) -> Planne
         switching_weight=SWITCHING_WEIGHT if as_bool(params.get("switching_costs", True)) else 0.0,
         solver=str(params.get("solver", "ipopt")),
     )
-    return Planner(problem, v_o, int(params.get("start_step", 0)) + 1)
+    return Planner(problem, v_o, int(params.get("start_step", 0)) + 1,
+                   float(params.get("model_efficiency", DEFAULT_MODEL_EFFICIENCY)))

@@ -8,7 +8,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 from ems_msgs.msg import BatteryPlan, CommunityObservation, ScenarioForecast
 
-from .factory import make_planner
+from .factory import DEFAULT_MODEL_EFFICIENCY, make_planner
 from .planner import EffectiveForecast, PlanningState
 
 
@@ -36,6 +36,7 @@ class OptimizerNode(Node):
         p = self.declare_parameters("", [
             ("start_step", 0), ("v_f", 1), ("v_o", 1), ("horizon", 24), ("switching_costs", True),
             ("solver", "ipopt"), ("n_scenarios", 1), ("forecast", "point"),
+            ("model_efficiency", DEFAULT_MODEL_EFFICIENCY),
         ])
         self.params = {x.name: x.value for x in p}
         self.planner = None  # built at the first observation, when the community's size is known

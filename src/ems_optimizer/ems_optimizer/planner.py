@@ -71,9 +71,15 @@ class PlanResult:
 
 
 class Planner:
-    def __init__(self, problem: FhcProblem, v_o: int, first_step: int):
+    """``model_efficiency``: the one-way efficiency the FHC model plans with; 0 means the square
+    root of the round-trip efficiency the community reports."""
+
+    def __init__(self, problem: FhcProblem, v_o: int, first_step: int, model_efficiency: float = 0.0):
         if v_o < 1:
             raise ValueError(f"v_o: must be >= 1, got {v_o}")
+        if not 0.0 <= model_efficiency <= 1.0:
+            raise ValueError(f"model_efficiency: expected 0 (from the community) or a value in (0, 1], got {model_efficiency}")
+        self.model_efficiency = float(model_efficiency)
         self.problem = problem
         self.v_o = int(v_o)
         self.first_step = int(first_step)
@@ -128,7 +134,8 @@ class Planner:
             soc0=state.soc_kwh,
             capacity=state.capacity_kwh,
             nominal_power=state.nominal_power_kw,
-            efficiency=np.sqrt(state.efficiency),  # CityLearn's one-way efficiency
+            efficiency=np.full_like(state.efficiency, self.model_efficiency) if self.model_efficiency
+            else np.sqrt(state.efficiency),
             forecast=forecast.scenarios[:, :, lead:lead + h],
             weights=forecast.weights,
             price=state.price_per_kwh[:h],
