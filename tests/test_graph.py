@@ -117,7 +117,7 @@ def test_bad_plans_are_rejected_and_the_run_goes_on(tmp_path, monkeypatch):
     from ems_bringup.config import load_config
     from ems_bringup.graph import NODES, graph_env, run_graph_processes, write_node_params
     from ems_msgs.msg import BatteryPlan, CommunityObservation
-    from ems_sim.community_node import qos
+    from ems_sim.community_node import LATCHED, STREAM
 
     env = graph_env()
     monkeypatch.setenv("ROS_DOMAIN_ID", env["ROS_DOMAIN_ID"])
@@ -128,7 +128,7 @@ def test_bad_plans_are_rejected_and_the_run_goes_on(tmp_path, monkeypatch):
     context = rclpy.context.Context()
     rclpy.init(context=context)
     node = rclpy.create_node("rogue_optimizer", context=context)
-    pub = node.create_publisher(BatteryPlan, "/ems/plan", qos(latched=True))
+    pub = node.create_publisher(BatteryPlan, "/ems/plan", LATCHED)
 
     def on_obs(msg):
         if msg.done:
@@ -138,7 +138,7 @@ def test_bad_plans_are_rejected_and_the_run_goes_on(tmp_path, monkeypatch):
         pub.publish(BatteryPlan(origin_step=msg.step, horizon=24, commit_steps=1, status="optimal",
                                 building_ids=list(msg.building_ids), energy_kwh=energy))
 
-    node.create_subscription(CommunityObservation, "/ems/observation", on_obs, qos())
+    node.create_subscription(CommunityObservation, "/ems/observation", on_obs, STREAM)
     executor = SingleThreadedExecutor(context=context)
     executor.add_node(node)
     stop = threading.Event()

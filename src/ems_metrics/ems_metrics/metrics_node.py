@@ -4,16 +4,15 @@ from __future__ import annotations
 import numpy as np
 import rclpy
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, QoSProfile
 
 from ems_msgs.msg import CommunityObservation, MetricsReport, ScenarioForecast
 
 from .service import MetricsService
 
-
-def qos(latched: bool) -> QoSProfile:
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
+# DESIGN.md section 3: reliable, keep-last; the latest forecast and plan transient-local.
+STREAM = QoSProfile(depth=100)
+LATCHED = QoSProfile(depth=100, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 class MetricsNode(Node):
@@ -22,9 +21,9 @@ class MetricsNode(Node):
         p = self.declare_parameters("", [("horizon", 24), ("start_step", 0), ("hours", 8760)])
         params = {x.name: x.value for x in p}
         self.service = MetricsService(params["horizon"], end_step=params["start_step"] + params["hours"])
-        self.pub = self.create_publisher(MetricsReport, "/ems/metrics", qos(False))
-        self.create_subscription(CommunityObservation, "/ems/observation", self.on_observation, qos(False))
-        self.create_subscription(ScenarioForecast, "/ems/forecast", self.on_forecast, qos(True))
+        self.pub = self.create_publisher(MetricsReport, "/ems/metrics", STREAM)
+        self.create_subscription(CommunityObservation, "/ems/observation", self.on_observation, STREAM)
+        self.create_subscription(ScenarioForecast, "/ems/forecast", self.on_forecast, LATCHED)
 
     def on_observation(self, msg: CommunityObservation) -> None:
         try:

@@ -4,17 +4,16 @@ from __future__ import annotations
 import numpy as np
 import rclpy
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, QoSProfile
 
 from ems_msgs.msg import BatteryPlan, CommunityObservation, ScenarioForecast
 
 from .factory import DEFAULT_MODEL_EFFICIENCY, make_planner
 from .planner import EffectiveForecast, PlanningState
 
-
-def qos(latched: bool) -> QoSProfile:
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
+# DESIGN.md section 3: reliable, keep-last; the latest forecast and plan transient-local.
+STREAM = QoSProfile(depth=100)
+LATCHED = QoSProfile(depth=100, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 def effective_forecast(msg: ScenarioForecast) -> EffectiveForecast:
@@ -41,9 +40,9 @@ class OptimizerNode(Node):
         self.params = {x.name: x.value for x in p}
         self.planner = None  # built at the first observation, when the community's size is known
         self.building_ids: list[str] = []
-        self.pub = self.create_publisher(BatteryPlan, "/ems/plan", qos(latched=True))
-        self.create_subscription(CommunityObservation, "/ems/observation", self.on_observation, qos(False))
-        self.create_subscription(ScenarioForecast, "/ems/forecast", self.on_forecast, qos(True))
+        self.pub = self.create_publisher(BatteryPlan, "/ems/plan", LATCHED)
+        self.create_subscription(CommunityObservation, "/ems/observation", self.on_observation, STREAM)
+        self.create_subscription(ScenarioForecast, "/ems/forecast", self.on_forecast, LATCHED)
         self.early_forecasts: list[ScenarioForecast] = []
 
     def on_observation(self, msg: CommunityObservation) -> None:

@@ -43,7 +43,7 @@ def ems_typestore(msg_folder: pathlib.Path | None = None):
     return store
 
 
-def qos_profile(transient_local: bool, depth: int = 10) -> Qos:
+def qos_profile(transient_local: bool, depth: int = 100) -> Qos:
     zero = QosTime(0, 0)
     return Qos(
         QosHistory.KEEP_LAST, depth, QosReliability.RELIABLE,

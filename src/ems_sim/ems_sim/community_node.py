@@ -14,25 +14,22 @@ import numpy as np
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, QoSProfile
 from rclpy.serialization import deserialize_message, serialize_message
 from rosgraph_msgs.msg import Clock
 
-from ems_msgs.msg import BatteryPlan, CommunityObservation
+from ems_msgs.msg import BatteryPlan, CommunityObservation, MetricsReport, ScenarioForecast
 
 from .bag import BagRecorder
 from .community import Community
 from .dataset import load_phase
 from .plan_book import Plan, PlanBook
 
+# DESIGN.md section 3: reliable, keep-last; the latest forecast and plan transient-local.
+STREAM = QoSProfile(depth=100)
+LATCHED = QoSProfile(depth=100, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
 HOUR_NS = 3_600_000_000_000
-
-
-def qos(latched: bool = False, depth: int = 100) -> QoSProfile:
-    return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=ReliabilityPolicy.RELIABLE,
-        durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE,
-    )
 
 
 def observation_msg(obs, stamp_ns: int) -> CommunityObservation:
@@ -75,16 +72,14 @@ class CommunityNode(Node):
         self.cv = threading.Condition()
         self.stop_requested = False
 
-        self.clock_pub = self.create_publisher(Clock, "/clock", qos(depth=10))
-        self.obs_pub = self.create_publisher(CommunityObservation, "/ems/observation", qos())
+        self.clock_pub = self.create_publisher(Clock, "/clock", QoSProfile(depth=10))
+        self.obs_pub = self.create_publisher(CommunityObservation, "/ems/observation", STREAM)
         self.recorder = BagRecorder(self.params["bag_path"]) if self.params["bag_path"] else None
-        self.create_subscription(BatteryPlan, "/ems/plan", self.on_plan, qos(latched=True), raw=True)
+        self.create_subscription(BatteryPlan, "/ems/plan", self.on_plan, LATCHED, raw=True)
         if self.recorder:
-            from ems_msgs.msg import MetricsReport, ScenarioForecast
-
             self.create_subscription(ScenarioForecast, "/ems/forecast",
-                                     lambda raw: self.record("/ems/forecast", raw), qos(latched=True), raw=True)
-            self.create_subscription(MetricsReport, "/ems/metrics", self.on_metrics, qos(), raw=True)
+                                     lambda raw: self.record("/ems/forecast", raw), LATCHED, raw=True)
+            self.create_subscription(MetricsReport, "/ems/metrics", self.on_metrics, STREAM, raw=True)
         self.now_ns = self.community.start * HOUR_NS
 
     # -- callbacks (executor thread) ---------------------------------------------------------
@@ -112,8 +107,6 @@ class CommunityNode(Node):
 
     def on_metrics(self, raw: bytes) -> None:
         self.record("/ems/metrics", raw)
-        from ems_msgs.msg import MetricsReport
-
         with self.cv:
             self.last_metrics_step = deserialize_message(raw, MetricsReport).step
             self.cv.notify_all()
