@@ -30,7 +30,6 @@ fi
 echo "setup: colcon build"
 export AMENT_PREFIX_PATH="$VIRTUAL_ENV"
 cd ros2_ws
-colcon --log-base log build --base-paths ../src --build-base build --install-base install \
-  --event-handlers console_cohesion- summary- status- --cmake-args -DBUILD_TESTING=OFF -Wno-dev \
-  > build.log 2>&1 || { tail -50 build.log; echo "setup: colcon build failed (ros2_ws/build.log)"; exit 1; }
+COLCON_DEFAULTS_FILE="$PWD/colcon_defaults.yaml" colcon --log-base log build > build.log 2>&1 \
+  || { tail -50 build.log; echo "setup: colcon build failed (ros2_ws/build.log)"; exit 1; }
 echo "setup: ready (source scripts/env.sh to use the workspace)"
