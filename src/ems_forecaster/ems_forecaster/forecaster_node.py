@@ -4,16 +4,15 @@ from __future__ import annotations
 import numpy as np
 import rclpy
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, QoSProfile
 
 from ems_msgs.msg import CommunityObservation, ScenarioForecast
 
 from .factory import make_forecast_service
 
-
-def qos(latched: bool) -> QoSProfile:
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
+# DESIGN.md section 3: reliable, keep-last; the latest forecast and plan transient-local.
+STREAM = QoSProfile(depth=100)
+LATCHED = QoSProfile(depth=100, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 def forecast_msg(fc, building_ids, stamp) -> ScenarioForecast:
@@ -41,8 +40,8 @@ class ForecasterNode(Node):
         ])
         self.service = make_forecast_service({x.name: x.value for x in p})
         self.building_ids = None
-        self.pub = self.create_publisher(ScenarioForecast, "/ems/forecast", qos(latched=True))
-        self.create_subscription(CommunityObservation, "/ems/observation", self.on_observation, qos(latched=False))
+        self.pub = self.create_publisher(ScenarioForecast, "/ems/forecast", LATCHED)
+        self.create_subscription(CommunityObservation, "/ems/observation", self.on_observation, STREAM)
 
     def on_observation(self, msg: CommunityObservation) -> None:
         if msg.done:
