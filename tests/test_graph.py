@@ -109,8 +109,9 @@ def test_config_errors_name_the_key(tmp_path):
 
 
 def test_bad_plans_are_rejected_and_the_run_goes_on(tmp_path, monkeypatch):
-    """A rogue optimiser sends plans of the wrong length and with NaN: each is rejected by name,
-    the community falls back to 0 kWh at once (no timeout), and the bag keeps every hour."""
+    """A rogue optimiser sends plans of the wrong length, with NaN, or reporting a failed solve:
+    each is rejected by name, the community falls back to 0 kWh at once (no timeout), and the bag
+    keeps every hour."""
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
 
@@ -133,9 +134,10 @@ def test_bad_plans_are_rejected_and_the_run_goes_on(tmp_path, monkeypatch):
     def on_obs(msg):
         if msg.done:
             return
-        n = 7 * 24 if msg.step % 2 == 0 else 3
-        energy = [float("nan")] * n if msg.step % 2 == 0 else [1.0] * n
-        pub.publish(BatteryPlan(origin_step=msg.step, horizon=24, commit_steps=1, status="optimal",
+        kind = msg.step % 3
+        energy = {0: [float("nan")] * 7 * 24, 1: [1.0] * 3, 2: []}[kind]
+        status = "Infeasible_Problem_Detected" if kind == 2 else "optimal"
+        pub.publish(BatteryPlan(origin_step=msg.step, horizon=24, commit_steps=1, status=status,
                                 building_ids=list(msg.building_ids), energy_kwh=energy))
 
     node.create_subscription(CommunityObservation, "/ems/observation", on_obs, STREAM)
@@ -160,8 +162,9 @@ def test_bad_plans_are_rejected_and_the_run_goes_on(tmp_path, monkeypatch):
     controlled = ts[ts.step > 300]
     assert (controlled.requested_energy_kwh == 0).all()
     status = controlled.groupby("step").plan_status.first()
-    assert status[status.index % 2 == 0].str.contains("rejected plan: energy_kwh: non-finite").all()
-    assert status[status.index % 2 == 1].str.contains("rejected plan: energy_kwh: expected 7\\*24").all()
+    assert status[status.index % 3 == 0].str.contains("rejected plan: energy_kwh: non-finite").all()
+    assert status[status.index % 3 == 1].str.contains("rejected plan: energy_kwh: expected 7\\*24").all()
+    assert status[status.index % 3 == 2].str.contains("optimiser: Infeasible_Problem_Detected").all()
     with Reader(bag) as reader:
         topics = [c.topic for c, _, _ in reader.messages()]
     assert topics.count("/ems/observation") == 6 and topics.count("/ems/plan") == 5
