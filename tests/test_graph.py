@@ -14,7 +14,9 @@ from rosbags.rosbag2 import Reader
 
 pytestmark = pytest.mark.graph
 
-WINDOW = ["--set", "start_step=2000", "--set", "hours=72"]
+# The equality run is an end-to-end case: 72 h in CI, any size with EMS_TEST_HOURS (8760: the year).
+HOURS = int(os.environ.get("EMS_TEST_HOURS", "72"))
+WINDOW = ["--set", f"start_step={min(2000, 8760 - HOURS)}", "--set", f"hours={HOURS}"]
 
 
 def ems(*args, check=True, timeout=600):
@@ -40,14 +42,15 @@ def small_model(tmp_path_factory):
     return path
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("forecast", ["perfect", "point"])
-def test_graph_equals_inproc_on_72_hours(tmp_path, forecast, small_model):
+def test_graph_equals_inproc(tmp_path, forecast, small_model):
     extra = ["--set", f"forecast={forecast}", "--set", f"model_path={small_model}"]
     ems("run", "--mode", "graph", "--out", str(tmp_path / "graph"), "--quiet", *WINDOW, *extra)
     ems("run", "--mode", "inproc", "--out", str(tmp_path / "inproc"), "--quiet", *WINDOW, *extra)
     g = pd.read_csv(tmp_path / "graph" / "timeseries.csv")
     i = pd.read_csv(tmp_path / "inproc" / "timeseries.csv")
-    assert len(g) == 72 * 7
+    assert len(g) == HOURS * 7
     assert (g.plan_status.iloc[7:] == "plan").all(), g.plan_status.value_counts()
     np.testing.assert_array_equal(g.requested_energy_kwh, i.requested_energy_kwh)  # identical plans
     np.testing.assert_array_equal(g.soc_kwh, i.soc_kwh)
@@ -62,12 +65,12 @@ def test_graph_equals_inproc_on_72_hours(tmp_path, forecast, small_model):
         assert kg["kpis"]["score"] < 0.95
 
     counts = kg["timings"]["bag_messages"]
-    assert counts["/ems/observation"] == 72 and counts["/clock"] == 72
-    assert counts["/ems/plan"] == 71 and counts["/ems/forecast"] == 71
-    assert counts["/ems/metrics"] == 72
+    assert counts["/ems/observation"] == HOURS and counts["/clock"] == HOURS
+    assert counts["/ems/plan"] == HOURS - 1 and counts["/ems/forecast"] == HOURS - 1
+    assert counts["/ems/metrics"] == HOURS
     assert (tmp_path / "graph" / "report.png").stat().st_size > 10_000
     saved = yaml.safe_load((tmp_path / "graph" / "config.yaml").read_text())["/**"]["ros__parameters"]
-    assert saved["forecast"] == forecast and saved["hours"] == 72
+    assert saved["forecast"] == forecast and saved["hours"] == HOURS
 
 
 def test_missing_optimizer_falls_back_and_keeps_the_bag(tmp_path):
