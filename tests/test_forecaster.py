@@ -97,6 +97,51 @@ def test_online_features_and_predictions_equal_the_vectorised_ones(model, test_d
     assert checked == origins.size
 
 
+def test_online_adaptation_is_learned_causally_and_deterministically(model, test_data):
+    """The residual correction: on by default, it changes forecasts, two runs agree exactly, and
+    forecasts at origin k do not depend on rows >= k (the hypothesis test above covers it too)."""
+    origins = np.arange(WINDOW, TEST_ROWS, 7)
+    plain = model.predict_origins(*test_data, origins, adapt=False)
+    adapted = model.predict_origins(*test_data, origins)
+    assert model.adapt_step > 0
+    np.testing.assert_array_equal(adapted[origins <= WINDOW + N_LEADS], plain[origins <= WINDOW + N_LEADS])
+    assert np.abs(adapted - plain)[-5:].max() > 0
+    origin = 400
+    first = _run_online(model, test_data, origin).forecast(origin, N_LEADS)
+    perturbed = [a.copy() for a in test_data]
+    perturbed[0][origin:] *= 3.0
+    perturbed[1][origin:] = 0.0
+    again = _run_online(model, perturbed, origin).forecast(origin, N_LEADS)
+    np.testing.assert_array_equal(first, again)
+    np.testing.assert_allclose(first, adapted[origins == origin][0] if origin in origins
+                               else model.predict_origins(*test_data, [origin])[0], rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("kind", ["mean", "median"])
+def test_both_correction_kinds_agree_online_and_vectorised(model, test_data, kind):
+    from ems_forecaster.model import ResidualCorrector
+    import copy
+    variant = copy.copy(model)
+    variant.adapt_kind, variant.adapt_step = kind, 0.1
+    online = _run_online(variant, test_data, 420)
+    np.testing.assert_allclose(online.forecast(420, N_LEADS), variant.predict_origins(*test_data, [420])[0],
+                               rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="kind"):
+        ResidualCorrector(2, 3, 0.1, "mode")
+
+
+def test_forecasts_do_not_depend_on_which_origins_are_requested(model, test_data):
+    """The corrector learns from the blend of every hour, so skipping forecasts (v_F > 1) changes nothing."""
+    load, solar, exogenous = test_data
+    every, sparse = OnlineForecaster(model), OnlineForecaster(model)
+    for step in range(450):
+        every.observe(step, load[step], solar[step], exogenous[step])
+        sparse.observe(step, load[step], solar[step], exogenous[step])
+        a = every.forecast(step + 1, N_LEADS)
+        if step % 5 == 0:
+            np.testing.assert_array_equal(sparse.forecast(step + 1, N_LEADS), a)
+
+
 def test_shorter_requests_are_served_and_longer_refused(model, test_data):
     online = _run_online(model, test_data, 300)
     full = online.forecast(300, N_LEADS)
@@ -125,6 +170,7 @@ def test_save_load_round_trip_is_exact(model, test_data, tmp_path):
     loaded = NetLoadForecaster.load(tmp_path / "model.pkl")
     origins = np.arange(WINDOW, TEST_ROWS, 5)
     np.testing.assert_array_equal(loaded.predict_origins(*test_data, origins), model.predict_origins(*test_data, origins))
+    assert (loaded.adapt_step, loaded.adapt_kind) == (model.adapt_step, model.adapt_kind)
 
 
 def test_same_seed_gives_identical_predictions(model, test_data):

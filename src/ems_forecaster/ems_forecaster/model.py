@@ -20,6 +20,9 @@ from .features import ENERGY_FEATURES, LEVEL_FEATURE, WINDOW, FeatureBuilder
 _FORMAT = "ems_forecaster.NetLoadForecaster/1"
 LGBM_WEIGHT = 0.5
 MIN_LEVEL_KWH = 0.05  # floor of the normalising level: a building that is nearly idle for a week
+ADAPT_STEP_KWH = 0.03
+"""Rate of the online residual correction (:class:`ResidualCorrector`); 0 switches it off."""
+ADAPT_KIND = "mean"
 
 
 class HistoryArrays(Protocol):
@@ -52,6 +55,42 @@ class LinearModel:
         return {"mean": self.mean, "scale": self.scale, "coef": self.coef, "intercept": self.intercept}
 
 
+class ResidualCorrector:
+    """Causal online correction of the blend: a running level of each building's residual.
+
+    One value per (origin hour of day, building, lead), i.e. per building, lead and target hour of
+    day. The forecasts issued at origin ``p`` are fully resolved at origin ``p + n_leads`` (their last
+    target is hour ``p + n_leads - 1``); their residuals (actual - blend) then update the values of
+    class ``p mod 24``: ``kind="mean"`` an exponential moving average with weight ``rate`` per day,
+    ``kind="median"`` a sign step of ``rate`` kWh (a running median). The forecast at origin ``o``
+    adds the values of class ``o mod 24``, so it reads residuals of origins ``<= o - n_leads`` only,
+    whose targets are all ``<= o - 1``. The base stays the trained blend.
+
+    Phase 3 (buildings 11-17, v=1, switching costs): the median (0.02) had the lower MAE (0.517 vs
+    0.526) but the mean the better closed-loop score (0.03: 0.8822 vs 0.8883 without correction).
+    """
+
+    def __init__(self, n_buildings: int, n_leads: int, rate: float, kind: str = ADAPT_KIND):
+        if kind not in ("mean", "median"):
+            raise ValueError(f"kind: {kind!r}, expected 'mean' or 'median'")
+        self.n_leads = int(n_leads)
+        self.rate = float(rate)
+        self.kind = kind
+        self.values = np.zeros((24, int(n_buildings), self.n_leads))
+
+    def correction(self, origin: int) -> np.ndarray:
+        """[B, n_leads] to add to the blend issued at ``origin``."""
+        return self.values[int(origin) % 24]
+
+    def update(self, origin: int, residual: np.ndarray) -> None:
+        """Residuals [B, n_leads] of the blend issued at ``origin`` (all leads resolved)."""
+        values = self.values[int(origin) % 24]
+        if self.kind == "mean":
+            values += self.rate * (residual - values)
+        else:
+            values += self.rate * np.sign(residual - values)
+
+
 class NetLoadForecaster:
     """Forecasts each building's uncontrollable net load (load - solar) for leads 1..n_leads.
 
@@ -65,7 +104,8 @@ class NetLoadForecaster:
 
     def __init__(self, n_leads: int, seed: int = 0, n_estimators: int = 150, learning_rate: float = 0.1,
                  num_leaves: int = 31, min_data_in_leaf: int = 50, feature_fraction: float = 0.8,
-                 num_threads: int = 1):
+                 num_threads: int = 1, adapt_step: float = ADAPT_STEP_KWH,
+                 adapt_kind: str = ADAPT_KIND):
         if n_leads < 1:
             raise ValueError("n_leads: must be >= 1")
         self.n_leads = int(n_leads)
@@ -83,6 +123,8 @@ class NetLoadForecaster:
             "verbosity": -1,
         }
         self.n_estimators = int(n_estimators)
+        self.adapt_step = float(adapt_step)
+        self.adapt_kind = str(adapt_kind)
         self.exogenous_names: tuple[str, ...] | None = None
         self.boosters: list[lgb.Booster] = []
         self.linear: list[LinearModel] = []
@@ -148,9 +190,32 @@ class NetLoadForecaster:
         x = self._builder.build(history.load, history.solar, history.exogenous, [rows], leads)
         return self.predict_features(x, leads)[:, 0, :].T
 
-    def predict_origins(self, load, solar, exogenous, origins, n_leads: int | None = None) -> np.ndarray:
-        """Vectorised forecasts [O, B, n_leads] at many origins of full [T, ...] arrays."""
+    def predict_origins(self, load, solar, exogenous, origins, n_leads: int | None = None,
+                        adapt: bool = True) -> np.ndarray:
+        """Vectorised forecasts [O, B, n_leads] at many origins of full [T, ...] arrays.
+
+        With ``adapt`` (and ``adapt_step > 0``) the online residual correction is included exactly as
+        :class:`~ems_forecaster.online.OnlineForecaster` applies it to a run fed from row 0: it is
+        learned from the blends at every origin ``WINDOW .. max(origins)``, in origin order.
+        """
         n_leads = self.n_leads if n_leads is None else int(n_leads)
+        origins = np.asarray(origins, dtype=np.int64)
+        if not (adapt and self.adapt_step > 0 and origins.size):
+            return self._blend_origins(load, solar, exogenous, origins, n_leads)
+        net = np.asarray(load, dtype=float) - np.asarray(solar, dtype=float)
+        every = np.arange(WINDOW, int(origins.max()) + 1)
+        blend = self._blend_origins(load, solar, exogenous, every, self.n_leads)  # [O_all, B, L]
+        corrector = ResidualCorrector(net.shape[1], self.n_leads, self.adapt_step, self.adapt_kind)
+        corrected = np.empty_like(blend)
+        for i, origin in enumerate(every):
+            resolved = i - self.n_leads  # the origin whose last target is origin - 1
+            if resolved >= 0:
+                p = int(every[resolved])
+                corrector.update(p, net[p:p + self.n_leads].T - blend[resolved])
+            corrected[i] = blend[i] + corrector.correction(int(origin))
+        return corrected[origins - WINDOW][..., :n_leads]
+
+    def _blend_origins(self, load, solar, exogenous, origins, n_leads: int) -> np.ndarray:
         # One lead at a time keeps the feature array small ([O, B, F] rather than [L, O, B, F]).
         out = [self.predict_features(self._builder.build(load, solar, exogenous, origins, [lead]), [lead])[0]
                for lead in range(1, n_leads + 1)]
@@ -165,6 +230,8 @@ class NetLoadForecaster:
             "seed": self.seed,
             "params": self.params,
             "n_estimators": self.n_estimators,
+            "adapt_step": self.adapt_step,
+            "adapt_kind": self.adapt_kind,
             "exogenous_names": self.exogenous_names,
             "boosters": [b.model_to_string() for b in self.boosters],
             "linear": [m.state() for m in self.linear],
@@ -180,6 +247,8 @@ class NetLoadForecaster:
             raise ValueError(f"path: {path} is not a saved {_FORMAT} model")
         model = cls(state["n_leads"], seed=state["seed"])
         model.params, model.n_estimators = state["params"], state["n_estimators"]
+        model.adapt_step = float(state.get("adapt_step", ADAPT_STEP_KWH))
+        model.adapt_kind = str(state.get("adapt_kind", ADAPT_KIND))
         model._set_builder(state["exogenous_names"])
         model.boosters = [lgb.Booster(model_str=s) for s in state["boosters"]]
         model.linear = [LinearModel(**s) for s in state["linear"]]

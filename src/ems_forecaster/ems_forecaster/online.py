@@ -5,7 +5,7 @@ import numpy as np
 
 from .features import WINDOW
 from .history import History
-from .model import NetLoadForecaster
+from .model import NetLoadForecaster, ResidualCorrector
 
 
 class OnlineForecaster:
@@ -18,16 +18,50 @@ class OnlineForecaster:
     repeating the observed days backwards (:meth:`History.padded`), so a run that starts at hour 1
     (one observation) already gets forecasts; they approach the vectorised path's as the week fills
     and equal it from ``WINDOW`` observations on.
+
+    Online adaptation (model ``adapt_step > 0``, the default): every hour the blend of the next origin
+    is computed (whether or not a forecast is requested, so the result does not depend on ``v_F``),
+    and once all its targets are observed its residuals update a :class:`ResidualCorrector`, whose
+    per-building, lead and hour-of-day correction is added to every forecast. Only blends of origins
+    with a full week of history are learned from, so a run fed from hour 0 equals the vectorised
+    ``predict_origins(..., adapt=True)`` exactly.
     """
 
     def __init__(self, model: NetLoadForecaster):
         self.model = model
         self.history: History | None = None
+        self.corrector: ResidualCorrector | None = None
+        self._observed = 0  # observations received: the vectorised path's row index of the next origin
+        self._blends: dict[int, np.ndarray] = {}  # origin -> blend [B, n_leads], kept until resolved
+        self._current: tuple[int, np.ndarray] | None = None  # (origin, blend) of the next origin
 
     def observe(self, step: int, load_b, solar_b, exog_row) -> None:
         if self.history is None:
-            self.history = History(len(np.atleast_1d(load_b)), self.model.exogenous_names, WINDOW)
+            n_buildings = len(np.atleast_1d(load_b))
+            self.history = History(n_buildings, self.model.exogenous_names, max(WINDOW, self.model.n_leads))
+            if self.model.adapt_step > 0:
+                self.corrector = ResidualCorrector(n_buildings, self.model.n_leads, self.model.adapt_step,
+                                                   self.model.adapt_kind)
         self.history.append(step, load_b, solar_b, exog_row)
+        self._observed += 1
+        self._current = None
+        if self.corrector is None:
+            return
+        origin = int(step) + 1
+        # Blends issued at origin - n_leads are now resolved: their last target was hour ``step``.
+        resolved = self._blends.pop(origin - self.model.n_leads, None)
+        if resolved is not None:
+            rows = self.history.arrays()
+            net = (rows.load - rows.solar)[-self.model.n_leads:]  # hours origin - n_leads .. step
+            self.corrector.update(origin - self.model.n_leads, net.T - resolved)
+        # The blend of every origin is needed (forecast requested or not) to learn from its errors.
+        blend = self._blend()
+        self._current = (origin, blend)
+        if self._observed >= WINDOW:  # a full week: the origins the vectorised path has too
+            self._blends[origin] = blend
+
+    def _blend(self) -> np.ndarray:
+        return self.model.predict(self.history.padded(WINDOW), self.model.n_leads)
 
     def forecast(self, origin: int, n_leads: int) -> np.ndarray:
         """Net load [B, n_leads] for hours origin .. origin+n_leads-1."""
@@ -40,7 +74,10 @@ class OnlineForecaster:
             )
         if not 1 <= n_leads <= self.model.n_leads:
             raise ValueError(f"n_leads: {n_leads} outside 1..{self.model.n_leads} (the model's leads)")
-        return self.model.predict(self.history.padded(WINDOW), n_leads)
+        if self.corrector is None:
+            return self.model.predict(self.history.padded(WINDOW), n_leads)
+        blend = self._current[1] if self._current is not None else self._blend()
+        return (blend + self.corrector.correction(origin))[:, :n_leads]
 
 
 class PerfectForecaster:
