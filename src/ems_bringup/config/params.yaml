@@ -13,7 +13,7 @@
     generator: "gaussian_proportional"
     n_scenarios: 75
     switching_costs: true      # lambda = 0.5 when true, 0 when false
-    solver: "ipopt"            # CasADi solver plugin
+    solver: "piqp"             # CasADi solver plugin: piqp (default, fastest exact) or ipopt
     seed: 0
     plan_timeout_s: 30.0       # lock-step wait for a plan before the fallback [s wall]
     model_efficiency: 0.9110434  # one-way efficiency the FHC plans with (sqrt 0.83); 0 = from the community

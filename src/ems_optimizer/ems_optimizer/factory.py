@@ -30,7 +30,7 @@ def make_planner(params: dict, n_buildings: int, n_scenarios: int = 1) -> Planne
         horizon=int(params.get("horizon", 24)),
         n_scenarios=n_scenarios,
         switching_weight=SWITCHING_WEIGHT if as_bool(params.get("switching_costs", True)) else 0.0,
-        solver=str(params.get("solver", "ipopt")),
+        solver=str(params.get("solver", "piqp")),
     )
     return Planner(problem, v_o, int(params.get("start_step", 0)) + 1,
                    float(params.get("model_efficiency", DEFAULT_MODEL_EFFICIENCY)))

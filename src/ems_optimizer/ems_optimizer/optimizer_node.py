@@ -34,7 +34,7 @@ class OptimizerNode(Node):
         super().__init__("optimizer")
         p = self.declare_parameters("", [
             ("start_step", 0), ("v_f", 1), ("v_o", 1), ("horizon", 24), ("switching_costs", True),
-            ("solver", "ipopt"), ("n_scenarios", 1), ("forecast", "point"),
+            ("solver", "piqp"), ("n_scenarios", 1), ("forecast", "point"),
             ("model_efficiency", DEFAULT_MODEL_EFFICIENCY),
         ])
         self.params = {x.name: x.value for x in p}
