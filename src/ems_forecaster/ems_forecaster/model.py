@@ -20,7 +20,7 @@ from .features import ENERGY_FEATURES, LEVEL_FEATURE, WINDOW, FeatureBuilder
 _FORMAT = "ems_forecaster.NetLoadForecaster/1"
 LGBM_WEIGHT = 0.5
 MIN_LEVEL_KWH = 0.05  # floor of the normalising level: a building that is nearly idle for a week
-ADAPT_STEP_KWH = 0.03
+ADAPT_STEP_KWH = 0.02
 """Rate of the online residual correction (:class:`ResidualCorrector`); 0 switches it off."""
 ADAPT_KIND = "mean"
 
@@ -67,7 +67,8 @@ class ResidualCorrector:
     whose targets are all ``<= o - 1``. The base stays the trained blend.
 
     Phase 3 (buildings 11-17, v=1, switching costs): the median (0.02) had the lower MAE (0.517 vs
-    0.526) but the mean the better closed-loop score (0.03: 0.8822 vs 0.8883 without correction).
+    0.526) but the mean the better closed-loop score: 0.8883 without correction, mean at rate
+    0.05 / 0.03 / 0.02 / 0.01: 0.8834 / 0.8822 / 0.8816 / 0.8819 (full year, in-process, PIQP).
     """
 
     def __init__(self, n_buildings: int, n_leads: int, rate: float, kind: str = ADAPT_KIND):
