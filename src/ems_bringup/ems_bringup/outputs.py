@@ -11,6 +11,7 @@ import yaml
 from ems_metrics.kpis import district_kpis
 
 KPI_KEYS = ("cost", "carbon", "ramping", "one_minus_load_factor", "grid", "score", "score_no_switching")
+FORECAST_METRICS = ("mae", "mac_v", "mac_h", "es", "sdc_v", "sdc_h")
 
 
 def save_config(out: pathlib.Path, cfg: dict) -> pathlib.Path:
@@ -27,16 +28,14 @@ def kpis_from_timeseries(ts: pd.DataFrame) -> dict:
 
 
 def forecast_summary(report: dict) -> dict:
-    """The online forecast metrics of the last MetricsReport, grouped (by lead as lists)."""
+    """The forecast metrics of the last MetricsReport: effective and issued, MAE by lead as a list."""
     out = {}
-    for prefix in ("", "issued_"):
-        group = {k[len(prefix):]: v for k, v in report.items()
-                 if k.startswith(prefix) and not k.startswith("issued_" if not prefix else "~")
-                 and k[len(prefix):] in ("mae", "mac_v", "mac_h", "es", "sdc_v", "sdc_h")}
-        leads = sorted((int(k.rsplit("_", 1)[1]), v) for k, v in report.items()
-                       if k.startswith(f"{prefix}mae_lead_"))
-        group["mae_by_lead"] = [v for _, v in leads]
-        out["effective" if not prefix else "issued"] = group
+    for group, prefix in (("effective", ""), ("issued", "issued_")):
+        summary = {m: report[prefix + m] for m in FORECAST_METRICS if prefix + m in report}
+        lead_key = prefix + "mae_lead_"
+        leads = sorted((int(k[len(lead_key):]), v) for k, v in report.items() if k.startswith(lead_key))
+        summary["mae_by_lead"] = [v for _, v in leads]
+        out[group] = summary
     return out
 
 
