@@ -43,3 +43,27 @@ def test_round_trip(tmp_path):
         assert "float64[] energy_kwh" in schemas["ems_msgs/msg/BatteryPlan"]
         decoded = [m for _, _, _, m in reader.iter_decoded_messages(topics=["/ems/plan"])]
     np.testing.assert_allclose(decoded[2].energy_kwh, [0.2, -1.0])
+
+
+def test_concurrent_writers_keep_the_file_readable(tmp_path):
+    """Two threads write at once (a node's loop and its executor): every message reads back."""
+    import threading
+
+    bag = tmp_path / "bag"
+    rec = BagRecorder(bag)
+    plan = serialize_message(BatteryPlan(energy_kwh=[0.5] * 168, soc_kwh=[1.0] * 168, status="optimal"))
+
+    def writer(topic, payload, n):
+        for k in range(n):
+            rec.write(topic, k, payload)
+
+    threads = [threading.Thread(target=writer, args=("/ems/plan", plan, 3000)),
+               threading.Thread(target=writer, args=("/clock", serialize_message(Clock()), 3000))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    rec.close()
+    with open(next(bag.glob("*.mcap")), "rb") as f:
+        topics = [c.topic for _, c, _ in make_reader(f).iter_messages()]
+    assert topics.count("/ems/plan") == 3000 and topics.count("/clock") == 3000

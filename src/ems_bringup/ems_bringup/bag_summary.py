@@ -1,4 +1,4 @@
-"""What the run's bag says: the last metrics report and the issued forecasts (for the figures)."""
+"""What the run's bag says: message counts, the last metrics report, the forecasts of the fan chart."""
 from __future__ import annotations
 
 import pathlib
@@ -8,8 +8,10 @@ from rosbags.rosbag2 import Reader
 
 from ems_sim.bag import ems_typestore
 
+from .report import is_fan_origin
 
-def read_run_bag(path: pathlib.Path) -> dict:
+
+def read_run_bag(path: pathlib.Path, start: int) -> dict:
     store = ems_typestore()
     metrics, forecasts, counts = {}, {}, {}
     with Reader(path) as reader:
@@ -20,6 +22,8 @@ def read_run_bag(path: pathlib.Path) -> dict:
                 metrics = dict(zip(msg.names, (float(v) for v in msg.values)))
             elif conn.topic == "/ems/forecast":
                 msg = store.deserialize_cdr(raw, conn.msgtype)
+                if not is_fan_origin(int(msg.origin_step), start):
+                    continue
                 forecasts[int(msg.origin_step)] = np.asarray(msg.scenarios).reshape(
                     int(msg.n_scenarios), len(msg.building_ids), int(msg.horizon))
     return {"metrics": metrics, "forecasts": forecasts, "counts": counts}

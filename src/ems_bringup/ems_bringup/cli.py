@@ -40,7 +40,7 @@ def _run(args) -> int:
         raw_ts = out / "timeseries.csv"
         params = write_node_params(out, {**cfg, "bag_path": str(bag), "timeseries_path": str(raw_ts)})
         timings = run_graph_processes(params, out / "logs", cfg["hours"], cfg["start_step"], not args.quiet)
-        summary = read_run_bag(bag)
+        summary = read_run_bag(bag, cfg["start_step"])
         timings["bag_messages"] = summary["counts"]
         result = write_outputs(out, cfg, pd.read_csv(raw_ts), summary["metrics"], timings, "graph",
                                summary["forecasts"])
@@ -63,7 +63,7 @@ def _report(args) -> int:
     if (out / "bag" / "metadata.yaml").exists():
         from .bag_summary import read_run_bag
 
-        forecasts = read_run_bag(out / "bag")["forecasts"]
+        forecasts = read_run_bag(out / "bag", result["config"]["start_step"])["forecasts"]
     plot_report(out / "report.png", pd.read_csv(out / "timeseries.csv"), result, forecasts)
     print(out / "report.png")
     return 0

@@ -20,6 +20,7 @@ from ems_sim.dataset import load_phase
 from ems_sim.plan_book import Plan, PlanBook
 
 from .config import buildings_of
+from .report import is_fan_origin
 
 
 def run_inproc(cfg: dict, progress: bool = True) -> dict:
@@ -30,7 +31,7 @@ def run_inproc(cfg: dict, progress: bool = True) -> dict:
     metrics = MetricsService(cfg["horizon"], end_step=com.end)
     book = PlanBook(com.n_buildings)
     plans, status, solve_times, report = [], ["first hour: no battery energy"], [], {}
-    fan = {}  # forecasts issued every 12 h, for the report's fan chart
+    fan = {}  # the forecasts the report's fan chart shows
 
     t0 = time.perf_counter()
     com.apply(com.start, np.zeros(com.n_buildings))
@@ -44,7 +45,7 @@ def run_inproc(cfg: dict, progress: bool = True) -> dict:
         new_plans = []
         fc = forecasts.on_observation(step, obs.non_shiftable_load_kwh, obs.solar_generation_kwh, obs.exogenous_values)
         if fc is not None:
-            if (fc.origin_step - com.start) % 12 == 0:
+            if is_fan_origin(fc.origin_step, com.start):
                 fan[fc.origin_step] = fc.scenarios
             metrics.on_forecast(fc.origin_step, fc.next_origin_step, fc.point,
                                 fc.scenarios if fc.scenarios.shape[0] > 1 else None)

@@ -7,12 +7,19 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+FAN_EVERY_H = 12  # the fan chart shows the forecasts issued every 12 h from the run's start
+
+
+def is_fan_origin(origin: int, start: int) -> bool:
+    return (origin - start) % FAN_EVERY_H == 0
+
 
 def plot_report(path, ts, result, forecasts: dict | None = None, week_start: int | None = None) -> None:
     district = ts.groupby("step")[["net_consumption_kwh", "net_consumption_no_battery_kwh"]].sum()
     steps = district.index.to_numpy()
     if week_start is None:
-        week_start = int(steps[0] + max(0, min(len(steps) - 168, len(steps) // 2)))
+        offset = max(0, min(len(steps) - 168, len(steps) // 2))
+        week_start = int(steps[0] + offset - offset % FAN_EVERY_H)
     week = (steps >= week_start) & (steps < week_start + 168)
 
     fig, axes = plt.subplots(2, 2, figsize=(15, 9), constrained_layout=True)
@@ -33,7 +40,7 @@ def plot_report(path, ts, result, forecasts: dict | None = None, week_start: int
     actual = (ts.groupby("step")["net_consumption_no_battery_kwh"].sum())
     ax.plot(actual.loc[week_start:week_start + 167], color="k", lw=1.5, label="actual")
     if forecasts:
-        origins = [o for o in sorted(forecasts) if week_start <= o < week_start + 168 and (o - week_start) % 12 == 0]
+        origins = [o for o in sorted(forecasts) if week_start <= o < week_start + 168 and is_fan_origin(o, week_start)]
         for i, o in enumerate(origins):
             fc = np.asarray(forecasts[o])  # [N, B, L]
             district_fc = fc.sum(axis=1)
@@ -43,7 +50,8 @@ def plot_report(path, ts, result, forecasts: dict | None = None, week_start: int
                 lo, hi = np.quantile(district_fc, [0.1, 0.9], axis=0)
                 ax.fill_between(hours, lo, hi, color=color, alpha=0.2)
             ax.plot(hours, np.median(district_fc, axis=0), color=color, lw=1)
-    ax.set(title="District uncontrollable net load: forecasts issued every 12 h", xlabel="hour", ylabel="kWh")
+    ax.set(title=f"District uncontrollable net load: forecasts issued every {FAN_EVERY_H} h", xlabel="hour",
+           ylabel="kWh")
     ax.legend()
 
     ax = axes[1, 1]

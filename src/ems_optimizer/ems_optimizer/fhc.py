@@ -45,7 +45,8 @@ _IPOPT_OPTS = {
     "ipopt.jac_d_constant": "yes",
 }
 _CONIC_OPTS = {
-    "piqp": {"piqp.eps_abs": 1e-10, "piqp.eps_rel": 1e-12, "piqp.verbose": False},
+    # 250 iterations (PIQP's default) fell short on 2 of 8759 hours of a year; 1000 leaves margin.
+    "piqp": {"piqp.eps_abs": 1e-10, "piqp.eps_rel": 1e-12, "piqp.max_iter": 1000, "piqp.verbose": False},
 }
 
 

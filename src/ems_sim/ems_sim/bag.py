@@ -8,6 +8,7 @@ and each topic's offered QoS lands in metadata.yaml.
 from __future__ import annotations
 
 import pathlib
+import threading
 from typing import Iterable
 
 from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
@@ -53,7 +54,11 @@ def qos_profile(transient_local: bool, depth: int = 100) -> Qos:
 
 
 class BagRecorder:
-    """Write CDR messages of the EMS topics to ``path`` (a new folder) as a rosbag2 MCAP bag."""
+    """Write CDR messages of the EMS topics to ``path`` (a new folder) as a rosbag2 MCAP bag.
+
+    Thread-safe: a node writes its own publications from its main loop and what it hears from
+    executor callbacks, and rosbags' writer interleaving two writes corrupts the chunk.
+    """
 
     def __init__(self, path: str | pathlib.Path, topics: Iterable[str] = tuple(EMS_TOPICS)):
         self.path = pathlib.Path(path)
@@ -70,12 +75,17 @@ class BagRecorder:
             )
         self.counts = dict.fromkeys(self._connections, 0)
         self.closed = False
+        self._lock = threading.Lock()
 
     def write(self, topic: str, timestamp_ns: int, cdr: bytes) -> None:
-        self._writer.write(self._connections[topic], int(timestamp_ns), bytes(cdr))
-        self.counts[topic] += 1
+        with self._lock:
+            if self.closed:
+                raise ValueError(f"bag: {self.path} is closed")
+            self._writer.write(self._connections[topic], int(timestamp_ns), bytes(cdr))
+            self.counts[topic] += 1
 
     def close(self) -> None:
-        if not self.closed:
-            self._writer.close()
-            self.closed = True
+        with self._lock:
+            if not self.closed:
+                self._writer.close()
+                self.closed = True

@@ -85,7 +85,10 @@ class CommunityNode(Node):
     # -- callbacks (executor thread) ---------------------------------------------------------
     def record(self, topic: str, raw: bytes) -> None:
         if self.recorder and not self.recorder.closed:
-            self.recorder.write(topic, self.now_ns, raw)
+            try:
+                self.recorder.write(topic, self.now_ns, raw)
+            except ValueError:  # closed meanwhile: the run is over
+                pass
 
     def on_plan(self, raw: bytes) -> None:
         self.record("/ems/plan", raw)
