@@ -4,7 +4,6 @@ Every error names the key that is wrong, so a broken config stops before any nod
 """
 from __future__ import annotations
 
-import importlib.resources
 import pathlib
 
 import yaml

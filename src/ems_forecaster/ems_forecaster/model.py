@@ -23,6 +23,11 @@ MIN_LEVEL_KWH = 0.05  # floor of the normalising level: a building that is nearl
 ADAPT_STEP_KWH = 0.02
 """Rate of the online residual correction (:class:`ResidualCorrector`); 0 switches it off."""
 ADAPT_KIND = "mean"
+AR_LAGS = 0
+"""Recent lead-1 residuals regressed on by :class:`RecentResidualTerm`; 0 switches it off."""
+AR_FORGET = 0.999
+"""Forgetting factor per origin of the :class:`RecentResidualTerm` least squares."""
+AR_RIDGE_KWH2 = 1.0
 
 
 class HistoryArrays(Protocol):
@@ -92,6 +97,52 @@ class ResidualCorrector:
             values += self.rate * np.sign(residual - values)
 
 
+class RecentResidualTerm:
+    """Causal online correction from the most recent errors (spiky loads persist).
+
+    Fed every origin ``o`` in order with the base forecast (blend + :class:`ResidualCorrector`)
+    ``base_o`` [B, L] and the newest observed net load ``net[o - 1]`` [B]. Keeps the lead-1 residuals
+    ``r_t = net[t] - base_t[:, 0]`` of the last ``lags`` targets ``t = o-1 .. o-lags`` as the regressors
+    ``x_o`` [B, lags]; lead ``h`` of origin ``o`` gets ``x_o @ phi_h``. ``phi_h`` is exponentially
+    weighted (factor ``forget`` per origin) ridge least squares, shared by the buildings, on the
+    resolved pairs ``(x_p, net[p + h - 1] - base_p[:, h - 1])``: at origin ``o`` the pair of origin
+    ``p = o - h`` (target ``o - 1``) is added. So everything read at origin ``o`` is a row ``<= o - 1``.
+    """
+
+    def __init__(self, n_buildings: int, n_leads: int, lags: int, forget: float = AR_FORGET,
+                 ridge: float = AR_RIDGE_KWH2):
+        self.n_leads, self.lags = int(n_leads), int(lags)
+        self.forget, self.ridge = float(forget), float(ridge)
+        self.recent = np.zeros((int(n_buildings), self.lags))  # lead-1 residuals of targets o-1, o-2, ...
+        self.sxx = np.zeros((self.n_leads, self.lags, self.lags))
+        self.sxe = np.zeros((self.n_leads, self.lags))
+        self.phi = np.zeros((self.n_leads, self.lags))
+        self._past: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # origin -> (base, x)
+
+    def step(self, origin: int, base: np.ndarray, net_previous: np.ndarray) -> np.ndarray:
+        """Correction [B, L] to add to ``base`` [B, L] at ``origin``; ``net_previous`` is net[origin-1]."""
+        origin = int(origin)
+        newest = self._past.get(origin - 1)
+        if newest is not None:
+            self.recent = np.column_stack([net_previous - newest[0][:, 0], self.recent[:, :-1]])
+        updated = False
+        for h in range(1, self.n_leads + 1):
+            pair = self._past.get(origin - h)
+            if pair is None:
+                continue
+            x, e = pair[1], net_previous - pair[0][:, h - 1]
+            self.sxx[h - 1] = self.forget * self.sxx[h - 1] + x.T @ x
+            self.sxe[h - 1] = self.forget * self.sxe[h - 1] + x.T @ e
+            updated = True
+        self._past.pop(origin - self.n_leads, None)
+        if updated:
+            eye = self.ridge * np.eye(self.lags)
+            self.phi = np.linalg.solve(self.sxx + eye, self.sxe[..., None])[..., 0]
+        x = self.recent.copy()
+        self._past[origin] = (np.array(base, dtype=float), x)
+        return x @ self.phi.T
+
+
 class NetLoadForecaster:
     """Forecasts each building's uncontrollable net load (load - solar) for leads 1..n_leads.
 
@@ -106,7 +157,7 @@ class NetLoadForecaster:
     def __init__(self, n_leads: int, seed: int = 0, n_estimators: int = 150, learning_rate: float = 0.1,
                  num_leaves: int = 31, min_data_in_leaf: int = 50, feature_fraction: float = 0.8,
                  num_threads: int = 1, adapt_step: float = ADAPT_STEP_KWH,
-                 adapt_kind: str = ADAPT_KIND):
+                 adapt_kind: str = ADAPT_KIND, ar_lags: int = AR_LAGS, ar_forget: float = AR_FORGET):
         if n_leads < 1:
             raise ValueError("n_leads: must be >= 1")
         self.n_leads = int(n_leads)
@@ -126,6 +177,8 @@ class NetLoadForecaster:
         self.n_estimators = int(n_estimators)
         self.adapt_step = float(adapt_step)
         self.adapt_kind = str(adapt_kind)
+        self.ar_lags = int(ar_lags)
+        self.ar_forget = float(ar_forget)
         self.exogenous_names: tuple[str, ...] | None = None
         self.boosters: list[lgb.Booster] = []
         self.linear: list[LinearModel] = []
@@ -201,20 +254,37 @@ class NetLoadForecaster:
         """
         n_leads = self.n_leads if n_leads is None else int(n_leads)
         origins = np.asarray(origins, dtype=np.int64)
-        if not (adapt and self.adapt_step > 0 and origins.size):
+        if not (adapt and self.adapts and origins.size):
             return self._blend_origins(load, solar, exogenous, origins, n_leads)
         net = np.asarray(load, dtype=float) - np.asarray(solar, dtype=float)
         every = np.arange(WINDOW, int(origins.max()) + 1)
         blend = self._blend_origins(load, solar, exogenous, every, self.n_leads)  # [O_all, B, L]
-        corrector = ResidualCorrector(net.shape[1], self.n_leads, self.adapt_step, self.adapt_kind)
+        corrector, recent = self.new_correctors(net.shape[1])
         corrected = np.empty_like(blend)
         for i, origin in enumerate(every):
-            resolved = i - self.n_leads  # the origin whose last target is origin - 1
-            if resolved >= 0:
-                p = int(every[resolved])
-                corrector.update(p, net[p:p + self.n_leads].T - blend[resolved])
-            corrected[i] = blend[i] + corrector.correction(int(origin))
+            base = blend[i]
+            if corrector is not None:
+                resolved = i - self.n_leads  # the origin whose last target is origin - 1
+                if resolved >= 0:
+                    p = int(every[resolved])
+                    corrector.update(p, net[p:p + self.n_leads].T - blend[resolved])
+                base = base + corrector.correction(int(origin))
+            if recent is not None:
+                base = base + recent.step(int(origin), base, net[int(origin) - 1])
+            corrected[i] = base
         return corrected[origins - WINDOW][..., :n_leads]
+
+    @property
+    def adapts(self) -> bool:
+        return self.adapt_step > 0 or self.ar_lags > 0
+
+    def new_correctors(self, n_buildings: int):
+        """Fresh (ResidualCorrector | None, RecentResidualTerm | None) for a run."""
+        corrector = (ResidualCorrector(n_buildings, self.n_leads, self.adapt_step, self.adapt_kind)
+                     if self.adapt_step > 0 else None)
+        recent = (RecentResidualTerm(n_buildings, self.n_leads, self.ar_lags, self.ar_forget)
+                  if self.ar_lags > 0 else None)
+        return corrector, recent
 
     def _blend_origins(self, load, solar, exogenous, origins, n_leads: int) -> np.ndarray:
         # One lead at a time keeps the feature array small ([O, B, F] rather than [L, O, B, F]).
@@ -233,6 +303,8 @@ class NetLoadForecaster:
             "n_estimators": self.n_estimators,
             "adapt_step": self.adapt_step,
             "adapt_kind": self.adapt_kind,
+            "ar_lags": self.ar_lags,
+            "ar_forget": self.ar_forget,
             "exogenous_names": self.exogenous_names,
             "boosters": [b.model_to_string() for b in self.boosters],
             "linear": [m.state() for m in self.linear],
@@ -250,6 +322,8 @@ class NetLoadForecaster:
         model.params, model.n_estimators = state["params"], state["n_estimators"]
         model.adapt_step = float(state.get("adapt_step", ADAPT_STEP_KWH))
         model.adapt_kind = str(state.get("adapt_kind", ADAPT_KIND))
+        model.ar_lags = int(state.get("ar_lags", AR_LAGS))
+        model.ar_forget = float(state.get("ar_forget", AR_FORGET))
         model._set_builder(state["exogenous_names"])
         model.boosters = [lgb.Booster(model_str=s) for s in state["boosters"]]
         model.linear = [LinearModel(**s) for s in state["linear"]]

@@ -5,7 +5,7 @@ import numpy as np
 
 from .features import WINDOW
 from .history import History
-from .model import NetLoadForecaster, ResidualCorrector
+from .model import NetLoadForecaster, RecentResidualTerm, ResidualCorrector
 
 
 class OnlineForecaster:
@@ -31,34 +31,36 @@ class OnlineForecaster:
         self.model = model
         self.history: History | None = None
         self.corrector: ResidualCorrector | None = None
+        self.recent: RecentResidualTerm | None = None
         self._observed = 0  # observations received: the vectorised path's row index of the next origin
         self._blends: dict[int, np.ndarray] = {}  # origin -> blend [B, n_leads], kept until resolved
-        self._current: tuple[int, np.ndarray] | None = None  # (origin, blend) of the next origin
+        self._current: tuple[int, np.ndarray] | None = None  # (origin, forecast [B, n_leads]) of the next origin
 
     def observe(self, step: int, load_b, solar_b, exog_row) -> None:
         if self.history is None:
             n_buildings = len(np.atleast_1d(load_b))
             self.history = History(n_buildings, self.model.exogenous_names, max(WINDOW, self.model.n_leads))
-            if self.model.adapt_step > 0:
-                self.corrector = ResidualCorrector(n_buildings, self.model.n_leads, self.model.adapt_step,
-                                                   self.model.adapt_kind)
+            self.corrector, self.recent = self.model.new_correctors(n_buildings)
         self.history.append(step, load_b, solar_b, exog_row)
         self._observed += 1
         self._current = None
-        if self.corrector is None:
+        if not self.model.adapts:
             return
         origin = int(step) + 1
+        rows = self.history.arrays()
+        net = (rows.load - rows.solar)[-self.model.n_leads:]  # hours origin - n_leads .. step
         # Blends issued at origin - n_leads are now resolved: their last target was hour ``step``.
         resolved = self._blends.pop(origin - self.model.n_leads, None)
-        if resolved is not None:
-            rows = self.history.arrays()
-            net = (rows.load - rows.solar)[-self.model.n_leads:]  # hours origin - n_leads .. step
+        if resolved is not None and self.corrector is not None:
             self.corrector.update(origin - self.model.n_leads, net.T - resolved)
         # The blend of every origin is needed (forecast requested or not) to learn from its errors.
         blend = self._blend()
-        self._current = (origin, blend)
+        base = blend if self.corrector is None else blend + self.corrector.correction(origin)
         if self._observed >= WINDOW:  # a full week: the origins the vectorised path has too
             self._blends[origin] = blend
+            if self.recent is not None:
+                base = base + self.recent.step(origin, base, net[-1])
+        self._current = (origin, base)
 
     def _blend(self) -> np.ndarray:
         return self.model.predict(self.history.padded(WINDOW), self.model.n_leads)
@@ -74,10 +76,9 @@ class OnlineForecaster:
             )
         if not 1 <= n_leads <= self.model.n_leads:
             raise ValueError(f"n_leads: {n_leads} outside 1..{self.model.n_leads} (the model's leads)")
-        if self.corrector is None:
+        if not self.model.adapts:
             return self.model.predict(self.history.padded(WINDOW), n_leads)
-        blend = self._current[1] if self._current is not None else self._blend()
-        return (blend + self.corrector.correction(origin))[:, :n_leads]
+        return self._current[1][:, :n_leads]
 
 
 class PerfectForecaster:
