@@ -1,4 +1,3 @@
-
 from setuptools import setup
 
 setup(
