@@ -13,17 +13,19 @@ from .report import is_fan_origin
 
 def read_run_bag(path: pathlib.Path, start: int) -> dict:
     store = ems_typestore()
-    metrics, forecasts, counts = {}, {}, {}
+    metrics, metrics_step, forecasts, counts = {}, -1, {}, {}
     with Reader(path) as reader:
         for conn, _, raw in reader.messages():
             counts[conn.topic] = counts.get(conn.topic, 0) + 1
-            if conn.topic == "/ems/metrics":
+            if conn.topic == "/ems/metrics":  # the newest report (timestamps tie at the end of a run)
                 msg = store.deserialize_cdr(raw, conn.msgtype)
-                metrics = dict(zip(msg.names, (float(v) for v in msg.values)))
+                if msg.step > metrics_step:
+                    metrics_step = int(msg.step)
+                    metrics = dict(zip(msg.names, (float(v) for v in msg.values)))
             elif conn.topic == "/ems/forecast":
                 msg = store.deserialize_cdr(raw, conn.msgtype)
                 if not is_fan_origin(int(msg.origin_step), start):
                     continue
                 forecasts[int(msg.origin_step)] = np.asarray(msg.scenarios).reshape(
                     int(msg.n_scenarios), len(msg.building_ids), int(msg.horizon))
-    return {"metrics": metrics, "forecasts": forecasts, "counts": counts}
+    return {"metrics": metrics, "metrics_step": metrics_step, "forecasts": forecasts, "counts": counts}

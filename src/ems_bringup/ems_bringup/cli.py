@@ -42,6 +42,10 @@ def _run(args) -> int:
         timings = run_graph_processes(params, out / "logs", cfg["hours"], cfg["start_step"], not args.quiet)
         summary = read_run_bag(bag, cfg["start_step"])
         timings["bag_messages"] = summary["counts"]
+        end = cfg["start_step"] + cfg["hours"]
+        if summary["metrics_step"] != end:
+            print(f"ems: warning: the bag's newest metrics report is of hour {summary['metrics_step']}, "
+                  f"not {end}: forecast metrics in kpis.json are partial", file=sys.stderr)
         result = write_outputs(out, cfg, pd.read_csv(raw_ts), summary["metrics"], timings, "graph",
                                summary["forecasts"])
     k = result["kpis"]

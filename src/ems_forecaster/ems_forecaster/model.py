@@ -23,7 +23,7 @@ MIN_LEVEL_KWH = 0.05  # floor of the normalising level: a building that is nearl
 ADAPT_STEP_KWH = 0.02
 """Rate of the online residual correction (:class:`ResidualCorrector`); 0 switches it off."""
 ADAPT_KIND = "mean"
-AR_LAGS = 0
+AR_LAGS = 3
 """Recent lead-1 residuals regressed on by :class:`RecentResidualTerm`; 0 switches it off."""
 AR_FORGET = 0.999
 """Forgetting factor per origin of the :class:`RecentResidualTerm` least squares."""
@@ -103,20 +103,24 @@ class RecentResidualTerm:
     Fed every origin ``o`` in order with the base forecast (blend + :class:`ResidualCorrector`)
     ``base_o`` [B, L] and the newest observed net load ``net[o - 1]`` [B]. Keeps the lead-1 residuals
     ``r_t = net[t] - base_t[:, 0]`` of the last ``lags`` targets ``t = o-1 .. o-lags`` as the regressors
-    ``x_o`` [B, lags]; lead ``h`` of origin ``o`` gets ``x_o @ phi_h``. ``phi_h`` is exponentially
-    weighted (factor ``forget`` per origin) ridge least squares, shared by the buildings, on the
-    resolved pairs ``(x_p, net[p + h - 1] - base_p[:, h - 1])``: at origin ``o`` the pair of origin
+    ``x_o`` [B, lags]; lead ``h`` of building ``b`` at origin ``o`` gets ``x_o[b] @ phi[b, h]``.
+    ``phi[b, h]`` is exponentially weighted (factor ``forget`` per origin) ridge least squares on the
+    resolved pairs ``(x_p[b], net[p + h - 1, b] - base_p[b, h - 1])``: at origin ``o`` the pair of origin
     ``p = o - h`` (target ``o - 1``) is added. So everything read at origin ``o`` is a row ``<= o - 1``.
+
+    Phase 3, full year, in-process, PIQP (150 trees): score 0.88163 without it; 3 lags, forget 0.999:
+    one phi shared by the buildings 0.88074, per building (ridge 0.1) 0.88045.
     """
 
     def __init__(self, n_buildings: int, n_leads: int, lags: int, forget: float = AR_FORGET,
                  ridge: float = AR_RIDGE_KWH2):
         self.n_leads, self.lags = int(n_leads), int(lags)
         self.forget, self.ridge = float(forget), float(ridge)
-        self.recent = np.zeros((int(n_buildings), self.lags))  # lead-1 residuals of targets o-1, o-2, ...
-        self.sxx = np.zeros((self.n_leads, self.lags, self.lags))
-        self.sxe = np.zeros((self.n_leads, self.lags))
-        self.phi = np.zeros((self.n_leads, self.lags))
+        b = int(n_buildings)
+        self.recent = np.zeros((b, self.lags))  # lead-1 residuals of targets o-1, o-2, ...
+        self.sxx = np.zeros((b, self.n_leads, self.lags, self.lags))
+        self.sxe = np.zeros((b, self.n_leads, self.lags))
+        self.phi = np.zeros((b, self.n_leads, self.lags))
         self._past: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # origin -> (base, x)
 
     def step(self, origin: int, base: np.ndarray, net_previous: np.ndarray) -> np.ndarray:
@@ -131,8 +135,8 @@ class RecentResidualTerm:
             if pair is None:
                 continue
             x, e = pair[1], net_previous - pair[0][:, h - 1]
-            self.sxx[h - 1] = self.forget * self.sxx[h - 1] + x.T @ x
-            self.sxe[h - 1] = self.forget * self.sxe[h - 1] + x.T @ e
+            self.sxx[:, h - 1] = self.forget * self.sxx[:, h - 1] + x[:, :, None] * x[:, None, :]
+            self.sxe[:, h - 1] = self.forget * self.sxe[:, h - 1] + x * e[:, None]
             updated = True
         self._past.pop(origin - self.n_leads, None)
         if updated:
@@ -140,7 +144,7 @@ class RecentResidualTerm:
             self.phi = np.linalg.solve(self.sxx + eye, self.sxe[..., None])[..., 0]
         x = self.recent.copy()
         self._past[origin] = (np.array(base, dtype=float), x)
-        return x @ self.phi.T
+        return np.einsum("bk,blk->bl", x, self.phi)
 
 
 class NetLoadForecaster:

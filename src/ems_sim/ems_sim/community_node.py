@@ -55,7 +55,7 @@ class CommunityNode(Node):
         p = self.declare_parameters("", [
             ("phase", "3"), ("buildings", ""), ("start_step", 0), ("hours", 8760), ("v_o", 1),
             ("horizon", 24), ("plan_timeout_s", 30.0), ("bag_path", ""), ("timeseries_path", ""),
-            ("expected_subscribers", 3), ("discovery_timeout_s", 30.0), ("metrics_drain_s", 10.0),
+            ("expected_subscribers", 3), ("discovery_timeout_s", 30.0), ("metrics_drain_s", 60.0),
         ])
         self.params = {x.name: x.value for x in p}
         buildings = [b for b in str(self.params["buildings"]).split(",") if b.strip()] or None
