@@ -35,6 +35,14 @@ def test_data():
             data.exogenous[:TEST_ROWS].copy())
 
 
+def _variant(model, **attributes):
+    import copy
+    variant = copy.copy(model)
+    for name, value in attributes.items():
+        setattr(variant, name, value)
+    return variant
+
+
 def _run_online(model, arrays, until):
     """Feed rows 0 .. until-1 to an OnlineForecaster, return it."""
     load, solar, exogenous = arrays
@@ -61,8 +69,11 @@ def test_data_at_or_after_origin_never_changes_the_forecast(model, test_data, or
     else:
         perturbed[2][start:, 16:] = rng.integers(1, 13, perturbed[2][start:, 16:].shape)
 
+    assert model.adapt_step > 0 and model.ar_lags > 0  # both online terms are covered
     vectorised = model.predict_origins(*test_data, [origin])
     assert np.array_equal(model.predict_origins(*perturbed, [origin]), vectorised)
+    ar_only = _variant(model, adapt_step=0.0, ar_lags=2)  # the recent-residual term on its own
+    assert np.array_equal(ar_only.predict_origins(*perturbed, [origin]), ar_only.predict_origins(*test_data, [origin]))
     builder = FeatureBuilder(EXOGENOUS_COLUMNS)
     assert np.array_equal(builder.build(*perturbed, [origin], [1, 2, 3, 24]),
                           builder.build(*test_data, [origin], [1, 2, 3, 24]))
@@ -115,6 +126,27 @@ def test_online_adaptation_is_learned_causally_and_deterministically(model, test
     np.testing.assert_array_equal(first, again)
     np.testing.assert_allclose(first, adapted[origins == origin][0] if origin in origins
                                else model.predict_origins(*test_data, [origin])[0], rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("adapt_step, ar_lags", [(0.0, 1), (0.0, 3), (0.02, 2)])
+def test_recent_residual_term_is_causal_and_agrees_online_and_vectorised(model, test_data, adapt_step, ar_lags):
+    """The correction by recent residuals: it changes forecasts, online == vectorised, and the
+    forecast at origin k ignores rows >= k even with the last row perturbed hugely."""
+    variant = _variant(model, adapt_step=adapt_step, ar_lags=ar_lags)
+    without = _variant(model, adapt_step=adapt_step, ar_lags=0)
+    origins = np.arange(WINDOW, 430)
+    with_term = variant.predict_origins(*test_data, origins)
+    assert np.abs(with_term - without.predict_origins(*test_data, origins))[-20:].max() > 0
+    online = OnlineForecaster(variant)
+    load, solar, exogenous = test_data
+    for step in range(429):
+        online.observe(step, load[step], solar[step], exogenous[step])
+        if step + 1 >= WINDOW:
+            np.testing.assert_allclose(online.forecast(step + 1, N_LEADS), with_term[step + 1 - WINDOW],
+                                       rtol=0, atol=1e-12)
+    perturbed = [a.copy() for a in test_data]
+    perturbed[0][420:] += 50.0
+    np.testing.assert_array_equal(variant.predict_origins(*perturbed, [420]), variant.predict_origins(*test_data, [420]))
 
 
 @pytest.mark.parametrize("kind", ["mean", "median"])
@@ -171,6 +203,7 @@ def test_save_load_round_trip_is_exact(model, test_data, tmp_path):
     origins = np.arange(WINDOW, TEST_ROWS, 5)
     np.testing.assert_array_equal(loaded.predict_origins(*test_data, origins), model.predict_origins(*test_data, origins))
     assert (loaded.adapt_step, loaded.adapt_kind) == (model.adapt_step, model.adapt_kind)
+    assert (loaded.ar_lags, loaded.ar_forget) == (model.ar_lags, model.ar_forget)
 
 
 def test_same_seed_gives_identical_predictions(model, test_data):

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 import rclpy
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile
 
@@ -22,8 +23,17 @@ class MetricsNode(Node):
         params = {x.name: x.value for x in p}
         self.service = MetricsService(params["horizon"], end_step=params["start_step"] + params["hours"])
         self.pub = self.create_publisher(MetricsReport, "/ems/metrics", STREAM)
-        self.create_subscription(CommunityObservation, "/ems/observation", self.on_observation, STREAM)
         self.create_subscription(ScenarioForecast, "/ems/forecast", self.on_forecast, LATCHED)
+        # Join the lock-step only once the forecaster is in view: the community starts when it sees
+        # all observation subscribers, and then no forecast of the run can pass this node by.
+        # (a steady-clock timer: with use_sim_time a ROS-time timer would wait for /clock, i.e. forever)
+        self._join_timer = self.create_timer(0.05, self._join_when_forecaster_visible,
+                                             clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+    def _join_when_forecaster_visible(self) -> None:
+        if self.count_publishers("/ems/forecast") >= 1:
+            self.destroy_timer(self._join_timer)
+            self.create_subscription(CommunityObservation, "/ems/observation", self.on_observation, STREAM)
 
     def on_observation(self, msg: CommunityObservation) -> None:
         try:

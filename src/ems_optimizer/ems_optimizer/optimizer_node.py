@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 import rclpy
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile
 
@@ -41,9 +42,18 @@ class OptimizerNode(Node):
         self.planner = None  # built at the first observation, when the community's size is known
         self.building_ids: list[str] = []
         self.pub = self.create_publisher(BatteryPlan, "/ems/plan", LATCHED)
-        self.create_subscription(CommunityObservation, "/ems/observation", self.on_observation, STREAM)
         self.create_subscription(ScenarioForecast, "/ems/forecast", self.on_forecast, LATCHED)
+        # Join the lock-step only once the forecaster is in view: the community starts when it sees
+        # all observation subscribers, and then no forecast of the run can pass this node by.
+        # (a steady-clock timer: with use_sim_time a ROS-time timer would wait for /clock, i.e. forever)
+        self._join_timer = self.create_timer(0.05, self._join_when_forecaster_visible,
+                                             clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.early_forecasts: list[ScenarioForecast] = []
+
+    def _join_when_forecaster_visible(self) -> None:
+        if self.count_publishers("/ems/forecast") >= 1:
+            self.destroy_timer(self._join_timer)
+            self.create_subscription(CommunityObservation, "/ems/observation", self.on_observation, STREAM)
 
     def on_observation(self, msg: CommunityObservation) -> None:
         if msg.done:
