@@ -27,7 +27,7 @@ AR_LAGS = 3
 """Recent lead-1 residuals regressed on by :class:`RecentResidualTerm`; 0 switches it off."""
 AR_FORGET = 0.999
 """Forgetting factor per origin of the :class:`RecentResidualTerm` least squares."""
-AR_RIDGE_KWH2 = 10.0
+AR_RIDGE_KWH2 = 100.0
 """Ridge (kWh^2) of each building-lead regression of :class:`RecentResidualTerm`."""
 
 
@@ -110,8 +110,8 @@ class RecentResidualTerm:
     ``p = o - h`` (target ``o - 1``) is added. So everything read at origin ``o`` is a row ``<= o - 1``.
 
     Phase 3, full year, in-process, PIQP (150 trees): score 0.88163 without it; 3 lags, forget 0.999:
-    one phi shared by the buildings 0.88074; per building, ridge 0.1 / 10 kWh^2: 0.88045 / 0.88036
-    (MAE lead 1 0.4159 -> 0.4042, mean 0.5282 -> 0.5271).
+    one phi shared by the buildings 0.88074; per building, ridge 0.1 / 10 / 30 / 100 kWh^2:
+    0.88045 / 0.88036 / 0.88024 / 0.88009 (MAE lead 1 0.4159 -> 0.4057, mean 0.5282 -> 0.5269).
     """
 
     def __init__(self, n_buildings: int, n_leads: int, lags: int, forget: float = AR_FORGET,
