@@ -66,3 +66,12 @@ def test_plan_book_commitment_and_fallbacks():
     assert book.energy_for(9)[1].startswith("fallback: no plan")
     with pytest.raises(ValueError, match="energy_kwh"):
         book.add(Plan(7, 1, np.full((2, 4), np.nan)))
+
+
+def test_plan_book_says_why_a_replan_hour_lacks_its_plan():
+    book = PlanBook(1)
+    book.add(Plan(5, 1, np.ones((1, 3))))
+    assert book.energy_with_reason(5, True, "optimal", 30.0)[1] == "plan"
+    assert book.energy_with_reason(6, False, None, 30.0)[1].endswith("past its commitment")
+    assert book.energy_with_reason(6, True, None, 2.5)[1].endswith("(no plan within 2.5 s)")
+    assert book.energy_with_reason(6, True, "Infeasible", 2.5)[1].endswith("(optimiser: Infeasible)")

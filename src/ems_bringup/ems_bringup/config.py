@@ -112,9 +112,3 @@ def validate(cfg: dict) -> None:
 def buildings_of(cfg: dict) -> list[str] | None:
     return [b.strip() for b in str(cfg["buildings"]).split(",") if b.strip()] or None
 
-
-def node_params(cfg: dict, **extra) -> dict:
-    """The ROS parameters of a node process: the run's config plus node-specific extras."""
-    params = dict(cfg)
-    params.update(extra)
-    return params

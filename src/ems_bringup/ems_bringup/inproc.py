@@ -59,9 +59,7 @@ def run_inproc(cfg: dict, progress: bool = True) -> dict:
             replied = plan.status
             if plan.ok:
                 book.add(Plan(plan.origin_step, plan.commit_steps, plan.energy_kwh))
-        energy, why = book.energy_for(step)
-        if replied is not None and replied != "optimal":
-            why = f"{why} (optimiser: {replied})"
+        energy, why = book.energy_with_reason(step, planner.is_replan_step(step), replied, cfg["plan_timeout_s"])
         com.apply(step, energy)
         status.append(why)
     wall = time.perf_counter() - t0

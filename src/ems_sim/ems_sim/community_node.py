@@ -164,11 +164,7 @@ class CommunityNode(Node):
                         reply = self.plan_replies.pop(step, None)
                         for old in [k for k in self.plan_replies if k < step]:
                             del self.plan_replies[old]
-                energy, why = self.book.energy_for(step)
-                if replan and reply is None:
-                    why = f"{why} (no plan within {timeout:g} s)"
-                elif replan and reply != "optimal":
-                    why = f"{why} (optimiser: {reply})"
+                energy, why = self.book.energy_with_reason(step, replan, reply, timeout)
                 if why != "plan":
                     self.get_logger().warning(f"hour {step}: {why}")
             com.apply(step, energy)

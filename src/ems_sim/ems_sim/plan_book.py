@@ -47,3 +47,14 @@ class PlanBook:
             if lead < plan.horizon:
                 return plan.energy_kwh[:, lead].copy(), f"fallback: plan {plan.origin_step} past its commitment"
         return np.zeros(self.n_buildings), "fallback: no plan covers this hour, 0 kWh"
+
+    def energy_with_reason(self, step: int, replan: bool, reply: str | None,
+                           timeout_s: float) -> tuple[np.ndarray, str]:
+        """``energy_for(step)``, saying why a re-plan hour lacks its plan: ``reply`` is the
+        optimiser's status for the plan of this hour, None when none came within ``timeout_s``."""
+        energy, why = self.energy_for(step)
+        if replan and reply is None:
+            why = f"{why} (no plan within {timeout_s:g} s)"
+        elif replan and reply != "optimal":
+            why = f"{why} (optimiser: {reply})"
+        return energy, why
