@@ -1,9 +1,12 @@
 """FhcProblem against an independently written LP solved by scipy's HiGHS."""
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
 
 from ems_optimizer import fhc
-from ems_optimizer.fhc import FhcProblem
+from ems_optimizer.fhc import FhcProblem, pwl_pieces
 from reference_lp import reference_lp
 
 ETA = np.sqrt(0.9)
@@ -86,6 +89,8 @@ def _good_inputs():
     ("capacity", np.zeros(7), "capacity: expected values > 0"),
     ("efficiency", np.full(7, 1.2), "efficiency: expected values in (0, 1]"),
     ("weights", np.zeros(1), "weights: expected values > 0"),
+    ("price", np.r_[-0.1, np.ones(23)], "price: expected values >= 0"),
+    ("carbon", np.r_[-0.1, np.ones(23)], "carbon: expected values >= 0"),
 ])
 def test_invalid_input_names_the_field(field, value, message):
     problem = FhcProblem(7, 24, 1)
@@ -105,3 +110,48 @@ def test_solver_failure_is_reported_not_raised(monkeypatch):
     monkeypatch.setitem(fhc._IPOPT_OPTS, "ipopt.max_iter", 1)
     sol = FhcProblem(7, 24, 1, solver="ipopt").solve(**_good_inputs())
     assert sol.status == "Maximum_Iterations_Exceeded"
+
+
+@settings(max_examples=100, deadline=None)
+@given(arrays(float, st.integers(1, 12), elements=st.floats(-10, 10)), st.data())
+def test_pwl_pieces_max_equals_the_weighted_sum(offsets, data):
+    """max_j (slope_j z + icpt_j) == sum_s w_s max(0, o_s + z) everywhere, with and without piece 0."""
+    n = offsets.size
+    weights = data.draw(arrays(float, n, elements=st.floats(0, 5)))
+    z = np.linspace(-15, 15, 301)
+    exact = (weights * np.maximum(0.0, offsets + z[:, None])).sum(axis=1)
+    for first in (False, True):
+        slopes, icpts = pwl_pieces(weights, offsets, first=first)
+        assert slopes.shape == (n + first,)
+        pieces = np.max(slopes * z[:, None] + icpts, axis=1)
+        if not first:  # piece 0 (the zero function) is the bound u >= 0
+            pieces = np.maximum(pieces, 0.0)
+        np.testing.assert_allclose(pieces, exact, atol=1e-9 * (1 + np.abs(exact).max()))
+
+
+def test_pwl_pieces_broadcast_over_functions():
+    offsets = np.array([[[1.0, -2.0, 0.5]], [[0.0, 0.0, 3.0]]])  # (2, 1, 3): two functions
+    weights = np.array([0.2, 0.3, 0.5])
+    slopes, icpts = pwl_pieces(weights, offsets)
+    for f in range(2):
+        for z in (-4.0, -1.0, 0.3, 2.5):
+            exact = (weights * np.maximum(0, offsets[f, 0] + z)).sum()
+            assert max(0.0, np.max(slopes[f, 0] * z + icpts[f, 0])) == pytest.approx(exact)
+
+
+@pytest.mark.slow
+def test_full_scale_stochastic_instance_matches_reference_lp():
+    """7 buildings x 75 scenarios x 24 h, the study's scale (HiGHS takes seconds on this one)."""
+    rng = np.random.default_rng(75)
+    B, H, N = 7, 24, 75
+    inst = random_instance(rng, B, H, N)
+    yhat = rng.uniform(-1.0, 3.0, (B, H))
+    inst["forecast"] = yhat * (1 + 0.4 * rng.standard_normal((N, B, H)))  # gaussian_proportional-like
+    inst["weights"] = np.full(N, 1.0 / N)
+    sol = FhcProblem(B, H, N, switching_weight=0.5, solver="piqp").solve(**inst)
+    assert sol.status == "optimal"
+    ref = reference_lp(inst["soc0"], inst["capacity"], inst["nominal_power"], inst["efficiency"],
+                       inst["forecast"], inst["weights"], inst["price"], inst["carbon"],
+                       inst["prev_district_net"], 0.5, True)
+    assert sol.objective == pytest.approx(ref, rel=1e-6)
+    assert_feasible(sol, inst, True)

@@ -9,7 +9,8 @@ from hypothesis.extra.numpy import arrays
 from scipy.stats import wasserstein_distance
 
 from ems_metrics.forecast_metrics import (
-    ForecastTracker, energy_score, mac_h, mac_v, mae, sdc_h, sdc_v, wasserstein_1d)
+    ForecastTracker, energy_score, interval_coverage, mac_h, mac_v, mae, pit_histogram, sdc_h, sdc_v,
+    wasserstein_1d)
 
 # --- hand-computed cases -------------------------------------------------------------------------
 
@@ -131,13 +132,17 @@ def test_wasserstein_of_a_replicated_sample_is_zero(a, k):
 def batch_metrics(points, scens, actual, leads_at):
     """The tracker's summary recounted from all forecasts at once (origins 0..T-1, every hour)."""
     t_end = len(actual)
-    got = {k: [] for k in ("mae", "mac_v", "mac_h", "es", "sdc_v", "sdc_h")}
+    got = {k: [] for k in ("mae", "mac_v", "mac_h", "es", "sdc_v", "sdc_h", "coverage_80", "coverage_90")}
     by_lead = [[] for _ in range(points.shape[-1])]
+    pit = np.zeros(10)
     for k in range(t_end):
         n = min(leads_at(k), t_end - k)
         point, scen, y = points[k][:, :n], scens[k][:, :, :n].transpose(1, 0, 2), actual[k:k + n].T
         got["mae"].append(mae(y, point))
         got["es"].append(energy_score(y, scen))
+        got["coverage_80"].append(interval_coverage(y, scen, 0.1, 0.9))
+        got["coverage_90"].append(interval_coverage(y, scen, 0.05, 0.95))
+        pit += pit_histogram(y, scen)
         for lead in range(n):
             by_lead[lead].append(np.abs(y[:, lead] - point[:, lead]).mean())
         if n >= 2:
@@ -149,6 +154,7 @@ def batch_metrics(points, scens, actual, leads_at):
             got["sdc_v"].append(sdc_v(scen, scens[k - 1][:, :, :n_prev].transpose(1, 0, 2)))
     out = {k: float(np.mean(v)) if v else None for k, v in got.items()}
     out["mae_by_lead"] = [float(np.mean(v)) for v in by_lead if v]
+    out["pit"] = (pit / pit.sum()).tolist()
     return out
 
 
@@ -167,6 +173,7 @@ def test_tracker_matches_batch_recount_with_truncated_horizons():
     assert got.keys() == expected.keys()
     for name, value in expected.items():
         assert got[name] == pytest.approx(value, rel=1e-12), name
+    assert sum(got["pit"]) == pytest.approx(1.0)
 
 
 def test_reused_forecast_is_vertically_stable():
@@ -246,3 +253,55 @@ def test_tracker_matches_batch_recount_property(seed, t_end, lead, b):
             assert got[name] is None, name
         else:
             assert got[name] == pytest.approx(value, rel=1e-12), name
+
+
+# --- calibration: interval coverage and PIT ------------------------------------------------------
+
+
+def test_interval_coverage_hand_case():
+    # 0..10 (N = 11): quantile p at position 12 p: 0.2 (10 %), 9.8 (90 %); 5-95 %: clamped to 0, 10
+    scen = np.arange(11.0)[:, None]
+    assert interval_coverage([0.1], scen, 0.1, 0.9) == 0.0
+    assert interval_coverage([0.25], scen, 0.1, 0.9) == 1.0
+    assert interval_coverage([9.9], scen, 0.1, 0.9) == 0.0
+    assert interval_coverage([9.9], scen, 0.05, 0.95) == 1.0
+    # two buildings x two hours: 3 of 4 targets inside
+    scen2 = np.broadcast_to(np.arange(11.0)[:, None], (2, 11, 2))
+    assert interval_coverage([[5.0, 0.0], [2.0, 8.0]], scen2, 0.1, 0.9) == 0.75
+
+
+def test_pit_hand_cases():
+    scen = np.array([[1.0], [2.0], [3.0]])  # N = 3: PIT intervals of width 1/4
+    # y = 2.5 exceeds 2 scenarios: PIT uniform on [2/4, 3/4] -> bins 5, 6 (of 10) get 0.4, 0.6... exactly:
+    hist = pit_histogram([2.5], scen)
+    expected = np.zeros(10)
+    expected[5], expected[6], expected[7] = 0.4, 0.4, 0.2  # [0.5, 0.75] over bins of 0.1
+    np.testing.assert_allclose(hist, expected, atol=1e-12)
+    # below every scenario: [0, 1/4]
+    np.testing.assert_allclose(pit_histogram([0.0], scen)[:3], [0.4, 0.4, 0.2], atol=1e-12)
+    # a perfect sharp forecast (every scenario equals y): ties spread the PIT over [0, 1], flat
+    np.testing.assert_allclose(pit_histogram([2.0], np.full((3, 1), 2.0)), np.full(10, 0.1), atol=1e-12)
+
+
+def test_pit_is_flat_and_coverage_nominal_for_a_calibrated_ensemble():
+    rng = np.random.default_rng(1)
+    n, targets = 75, 20000
+    y = rng.normal(size=(targets, 1))
+    scen = rng.normal(size=(targets, n, 1))  # same distribution as y: calibrated
+    hist = pit_histogram(y, scen) / targets
+    np.testing.assert_allclose(hist, 0.1, atol=0.01)
+    assert interval_coverage(y, scen, 0.1, 0.9) == pytest.approx(0.8, abs=0.015)
+    assert interval_coverage(y, scen, 0.05, 0.95) == pytest.approx(0.9, abs=0.015)
+    # too narrow a spread: the PIT piles up in the outer bins and coverage falls short
+    narrow = pit_histogram(y, 0.5 * scen) / targets
+    assert narrow[0] > 0.15 and narrow[-1] > 0.15 and narrow[5] < 0.1
+    assert interval_coverage(y, 0.5 * scen, 0.1, 0.9) < 0.6
+
+
+@settings(max_examples=50, deadline=None)
+@given(arrays(float, (3, 6, 4), elements=st.floats(-5, 5)), arrays(float, (3, 4), elements=st.floats(-5, 5)))
+def test_pit_counts_every_target_once_and_ignores_labels(scen, y):
+    hist = pit_histogram(y, scen)
+    assert hist.sum() == pytest.approx(y.size)
+    assert np.all(hist >= -1e-12)
+    np.testing.assert_allclose(pit_histogram(y, scen[:, ::-1]), hist, atol=1e-9)

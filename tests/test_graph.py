@@ -42,10 +42,14 @@ def small_model(tmp_path_factory):
     return path
 
 
+SCENARIOS = ["--set", "generator=gaussian_proportional", "--set", "n_scenarios=8"]
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("forecast", ["perfect", "point"])
+@pytest.mark.parametrize("forecast", ["perfect", "point", "scenarios"])
 def test_graph_equals_inproc(tmp_path, forecast, small_model):
     extra = ["--set", f"forecast={forecast}", "--set", f"model_path={small_model}"]
+    extra += SCENARIOS if forecast == "scenarios" else []
     ems("run", "--mode", "graph", "--out", str(tmp_path / "graph"), "--quiet", *WINDOW, *extra)
     ems("run", "--mode", "inproc", "--out", str(tmp_path / "inproc"), "--quiet", *WINDOW, *extra)
     g = pd.read_csv(tmp_path / "graph" / "timeseries.csv")
@@ -60,6 +64,11 @@ def test_graph_equals_inproc(tmp_path, forecast, small_model):
     ki = json.loads((tmp_path / "inproc" / "kpis.json").read_text())
     assert kg["kpis"] == ki["kpis"]
     assert kg["forecast"]["effective"]["mae"] == pytest.approx(ki["forecast"]["effective"]["mae"], rel=1e-9)
+    if forecast == "scenarios":  # probabilistic metrics, the same in both modes
+        for key in ("es", "sdc_v", "sdc_h", "coverage_80", "coverage_90"):
+            assert kg["forecast"]["effective"][key] == pytest.approx(ki["forecast"]["effective"][key], rel=1e-9)
+        assert sum(kg["forecast"]["issued"]["pit"]) == pytest.approx(1.0)
+        assert 0.0 < kg["forecast"]["effective"]["coverage_80"] <= kg["forecast"]["effective"]["coverage_90"]
     if forecast == "perfect":  # the oracle must beat no battery even on three days
         assert kg["forecast"]["effective"]["mae"] == pytest.approx(0.0, abs=1e-12)
         assert kg["kpis"]["score"] < 0.95

@@ -37,6 +37,22 @@ def test_replans_on_schedule_with_the_effective_forecast():
     assert planner.effective_forecast(14) is None  # forecast 10 is due for revision at 14
 
 
+def test_plans_a_scenario_forecast_with_a_sibling_problem():
+    """A planner built for point forecasts plans a 5-scenario forecast exactly as a 5-scenario problem."""
+    planner = Planner(FhcProblem(B, H, 1, 0.5), v_o=1, first_step=0)
+    rng = np.random.default_rng(0)
+    scen = 1.0 + rng.normal(size=(5, B, H))
+    planner.on_forecast(EffectiveForecast(0, 1, scen, np.full(5, 0.2)))
+    plan = planner.on_state(PlanningState.from_observation(state(0)))
+    assert plan.ok
+    direct = FhcProblem(B, H, 5, 0.5).solve(
+        soc0=np.full(B, 1.0), capacity=np.full(B, 6.4), nominal_power=np.full(B, 5.0),
+        efficiency=np.sqrt(np.full(B, 0.9)), forecast=scen, weights=np.full(5, 0.2),
+        price=np.linspace(0.2, 0.5, 24)[:H], carbon=np.full(H, 0.3), prev_district_net=0.5)
+    assert plan.objective == pytest.approx(direct.objective, rel=1e-9)
+    np.testing.assert_allclose(plan.energy_kwh, direct.energy_kwh, atol=1e-7)
+
+
 def test_effective_forecast_slices_the_leads():
     problem = FhcProblem(B, H, 1, 0.5)
     seen = []

@@ -14,12 +14,9 @@ def _run(args) -> int:
     cfg = load_config(args.config, args.set)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    if cfg["forecast"] == "point":  # train (once, cached) before any node starts
-        from ems_forecaster.factory import default_model_path, load_or_train
+    from ems_forecaster.factory import prepare
 
-        n_leads = cfg["horizon"] + cfg["v_f"] - 1
-        cfg["model_path"] = str(cfg["model_path"] or default_model_path(n_leads, cfg["seed"]))
-        load_or_train(n_leads, cfg["seed"], cfg["model_path"], progress=not args.quiet)
+    cfg["model_path"] = prepare(cfg, progress=not args.quiet)  # train (once, cached) before any node starts
     from .outputs import save_config, write_outputs
 
     save_config(out, cfg)

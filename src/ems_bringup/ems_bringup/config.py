@@ -7,6 +7,8 @@ from __future__ import annotations
 import pathlib
 
 import yaml
+from ems_forecaster.factory import FORECAST_MODES as FORECASTS
+from ems_forecaster.scenarios import GENERATORS
 
 # key -> type of its value (DESIGN.md section 6).
 KEYS = {
@@ -14,7 +16,6 @@ KEYS = {
     "horizon": int, "forecast": str, "generator": str, "n_scenarios": int, "switching_costs": bool,
     "solver": str, "seed": int, "plan_timeout_s": float, "model_efficiency": float, "model_path": str,
 }
-FORECASTS = ("point", "perfect")
 SOLVERS = ("ipopt", "piqp")
 
 
@@ -94,6 +95,8 @@ def validate(cfg: dict) -> None:
         raise ConfigError(f"v_o: {cfg['v_o']} must be <= v_f ({cfg['v_f']})")
     if cfg["forecast"] not in FORECASTS:
         raise ConfigError(f"forecast: {cfg['forecast']!r} is not one of {', '.join(FORECASTS)}")
+    if cfg["generator"] not in GENERATORS:
+        raise ConfigError(f"generator: {cfg['generator']!r} is not one of {', '.join(GENERATORS)}")
     if cfg["solver"] not in SOLVERS:
         raise ConfigError(f"solver: {cfg['solver']!r} is not one of {', '.join(SOLVERS)}")
     if cfg["plan_timeout_s"] <= 0:

@@ -11,7 +11,7 @@ import yaml
 from ems_metrics.kpis import district_kpis
 
 KPI_KEYS = ("cost", "carbon", "ramping", "one_minus_load_factor", "grid", "score", "score_no_switching")
-FORECAST_METRICS = ("mae", "mac_v", "mac_h", "es", "sdc_v", "sdc_h")
+FORECAST_METRICS = ("mae", "mac_v", "mac_h", "es", "sdc_v", "sdc_h", "coverage_80", "coverage_90")
 
 
 def save_config(out: pathlib.Path, cfg: dict) -> pathlib.Path:
@@ -28,15 +28,21 @@ def kpis_from_timeseries(ts: pd.DataFrame) -> dict:
 
 
 def forecast_summary(report: dict) -> dict:
-    """The forecast metrics of the last MetricsReport: effective and issued, MAE by lead as a list."""
+    """The forecast metrics of the last MetricsReport: effective and issued; MAE by lead and the
+    PIT histogram as lists."""
     out = {}
     for group, prefix in (("effective", ""), ("issued", "issued_")):
         summary = {m: report[prefix + m] for m in FORECAST_METRICS if prefix + m in report}
-        lead_key = prefix + "mae_lead_"
-        leads = sorted((int(k[len(lead_key):]), v) for k, v in report.items() if k.startswith(lead_key))
-        summary["mae_by_lead"] = [v for _, v in leads]
+        summary["mae_by_lead"] = _numbered(report, prefix + "mae_lead_")
+        summary["pit"] = _numbered(report, prefix + "pit_")
         out[group] = summary
     return out
+
+
+def _numbered(report: dict, stem: str) -> list:
+    """The values of keys stem + <integer>, in the integers' order."""
+    items = [(k[len(stem):], v) for k, v in report.items() if k.startswith(stem)]
+    return [v for _, v in sorted((int(i), v) for i, v in items if i.isdigit())]
 
 
 def write_outputs(out: pathlib.Path, cfg: dict, ts: pd.DataFrame, report: dict, timings: dict,

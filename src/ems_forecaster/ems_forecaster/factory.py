@@ -6,7 +6,7 @@ import pathlib
 
 from .service import ForecastService
 
-FORECAST_MODES = ("point", "perfect")
+FORECAST_MODES = ("point", "scenarios", "perfect")
 
 
 def default_model_path(n_leads: int, seed: int) -> pathlib.Path:
@@ -19,7 +19,7 @@ def load_or_train(n_leads: int, seed: int, path: str | os.PathLike | None = None
     from .model import NetLoadForecaster
     from .training import train_from_phase
 
-    path = pathlib.Path(path) if path else default_model_path(n_leads, seed)
+    path = model_path(n_leads, seed, path)
     if path.exists():
         model = NetLoadForecaster.load(path)
         if model.n_leads >= n_leads:
@@ -28,22 +28,71 @@ def load_or_train(n_leads: int, seed: int, path: str | os.PathLike | None = None
     return train_from_phase("1", n_leads=n_leads, seed=seed, path=path, progress=progress)
 
 
-def make_forecast_service(params: dict) -> ForecastService:
+def model_path(n_leads: int, seed: int, path: str | os.PathLike | None = None) -> pathlib.Path:
+    return pathlib.Path(path) if path else default_model_path(n_leads, seed)
+
+
+def uses_model(params: dict) -> bool:
+    mode = str(params.get("forecast", "point"))
+    return mode == "point" or (mode == "scenarios" and str(params.get("generator")) != "perfect")
+
+
+def prepare(params: dict, progress: bool = True) -> str:
+    """Train the model (and fit the residual library) a config needs, once, cached; its path or ''."""
+    if not uses_model(params):
+        return ""
+    n_leads = int(params["horizon"]) + int(params["v_f"]) - 1
+    seed = int(params.get("seed", 0))
+    path = model_path(n_leads, seed, params.get("model_path") or None)
+    model = load_or_train(n_leads, seed, path, progress)
+    if params.get("forecast") == "scenarios" and params.get("generator") == "residual_trajectories":
+        from .scenarios import load_or_fit_library
+
+        load_or_fit_library(model, path, progress)
+    return str(path)
+
+
+def make_forecast_service(params: dict, progress: bool = True) -> ForecastService:
+    """``forecast``: point (N = 1), scenarios (``generator``, ``n_scenarios``) or perfect (N = 1).
+
+    The ``perfect`` generator forecasts with the perfect forecaster: N copies of the real future.
+    """
+    from .scenarios import GENERATORS, make_generator
+
     mode = str(params.get("forecast", "point"))
     if mode not in FORECAST_MODES:
         raise ValueError(f"forecast: unknown mode {mode!r}; choose one of {', '.join(FORECAST_MODES)}")
+    generator_name = str(params.get("generator", "gaussian_proportional"))
+    if mode == "scenarios" and generator_name not in GENERATORS:
+        raise ValueError(f"generator: unknown {generator_name!r}; choose one of {', '.join(GENERATORS)}")
     v_f, horizon, seed = int(params["v_f"]), int(params["horizon"]), int(params.get("seed", 0))
+    n_scenarios = int(params.get("n_scenarios", 75))
     first_step = int(params.get("start_step", 0)) + 1
     n_leads = horizon + v_f - 1
-    if mode == "perfect":
+    if mode == "perfect" or (mode == "scenarios" and generator_name == "perfect"):
         from ems_sim.dataset import load_phase
 
         from .online import PerfectForecaster
 
         buildings = [b for b in str(params.get("buildings", "")).split(",") if b.strip()] or None
         data = load_phase(str(params.get("phase", "3")), buildings)
-        return ForecastService(PerfectForecaster(data.uncontrollable_net_load_kwh), v_f, horizon, first_step, "perfect")
+        oracle = PerfectForecaster(data.uncontrollable_net_load_kwh)
+        if mode == "perfect":
+            return ForecastService(oracle, v_f, horizon, first_step, "perfect")
+        return ForecastService(oracle, v_f, horizon, first_step, "perfect/perfect",
+                               make_generator("perfect", n_scenarios, seed))
     from .online import OnlineForecaster
 
-    model = load_or_train(n_leads, seed, params.get("model_path") or None)
-    return ForecastService(OnlineForecaster(model), v_f, horizon, first_step, "lgbm+linear/point")
+    path = model_path(n_leads, seed, params.get("model_path") or None)
+    model = load_or_train(n_leads, seed, path, progress)
+    forecaster = OnlineForecaster(model)
+    if mode == "point":
+        return ForecastService(forecaster, v_f, horizon, first_step, "lgbm+linear/point")
+    library = None
+    if generator_name == "residual_trajectories":
+        from .scenarios import load_or_fit_library
+
+        library = load_or_fit_library(model, path, progress)
+    generator = make_generator(generator_name, n_scenarios, seed, library)
+    return ForecastService(forecaster, v_f, horizon, first_step, f"lgbm+linear/{generator_name}",
+                           generator, forecaster.level)

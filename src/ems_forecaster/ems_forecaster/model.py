@@ -211,6 +211,13 @@ class NetLoadForecaster:
             self.linear.append(LinearModel.fit(x, y))
         return self
 
+    def unfitted_copy(self) -> "NetLoadForecaster":
+        """A new, untrained model with the same settings (for cross-fitting)."""
+        copy = NetLoadForecaster(self.n_leads, seed=self.seed, adapt_step=self.adapt_step,
+                                 adapt_kind=self.adapt_kind, ar_lags=self.ar_lags, ar_forget=self.ar_forget)
+        copy.params, copy.n_estimators = dict(self.params), self.n_estimators
+        return copy
+
     # ------------------------------------------------------------ predict
     def predict_features(self, features: np.ndarray, leads) -> np.ndarray:
         """Blend predictions [L, ...] for features [L, ..., F] of the given leads (1-based)."""

@@ -25,9 +25,14 @@ class IssuedForecast:
 
 
 class ForecastService:
-    """Feeds observations to a forecaster and issues forecasts on the revision schedule."""
+    """Feeds observations to a forecaster and issues forecasts on the revision schedule.
 
-    def __init__(self, forecaster, v_f: int, horizon: int, first_step: int, method: str):
+    With a scenario ``generator`` each issue carries its N equiprobable scenarios around the point
+    forecast; ``level`` (if given) returns the buildings' load levels the generator scales by.
+    """
+
+    def __init__(self, forecaster, v_f: int, horizon: int, first_step: int, method: str,
+                 generator=None, level=None):
         if v_f < 1 or horizon < 1:
             raise ValueError(f"v_f, horizon: must be >= 1, got {v_f}, {horizon}")
         self.forecaster = forecaster
@@ -35,6 +40,8 @@ class ForecastService:
         self.horizon = int(horizon)
         self.first_step = int(first_step)
         self.method = method
+        self.generator = generator
+        self.level = level
 
     @property
     def n_leads(self) -> int:
@@ -50,11 +57,17 @@ class ForecastService:
         if not self.is_revision_step(step):
             return None
         point = np.ascontiguousarray(self.forecaster.forecast(step, self.n_leads), dtype=float)
+        if self.generator is None:
+            scenarios = point[np.newaxis]
+        else:
+            level = None if self.level is None else self.level()
+            scenarios = np.ascontiguousarray(self.generator.draw(step, point, level))
+        n = scenarios.shape[0]
         return IssuedForecast(
             origin_step=step,
             next_origin_step=step + self.v_f,
             point=point,
-            scenarios=point[np.newaxis],
-            weights=np.ones(1),
+            scenarios=scenarios,
+            weights=np.full(n, 1.0 / n),
             method=self.method,
         )

@@ -49,9 +49,7 @@ def energy_score(actual, scenarios):
     actual [..., H], scenarios [..., N, H]:
     ES = 1/N sum_j ||y - x_j|| - 1/(2 N^2) sum_j sum_k ||x_j - x_k||.
     """
-    actual, scenarios = np.asarray(actual, dtype=float), np.asarray(scenarios, dtype=float)
-    if scenarios.ndim < 2 or scenarios.shape[:-2] + scenarios.shape[-1:] != actual.shape:
-        raise ValueError(f"scenarios must be [..., N, H] for actual [..., H], got {scenarios.shape}, {actual.shape}")
+    actual, scenarios = _scenario_pair(actual, scenarios)
     n, h = scenarios.shape[-2:]
     sets = scenarios.reshape(-1, n, h)
     to_actual = np.linalg.norm(sets - actual.reshape(-1, 1, h), axis=-1).mean(axis=-1)
@@ -84,6 +82,46 @@ def sdc_h(scen):
     scen = np.asarray(scen, dtype=float)
     _min_horizon(scen, 2)
     return float(np.mean(_w1_sets(scen[..., 1:], scen[..., :-1])))
+
+
+def interval_coverage(actual, scenarios, lower, upper):
+    """Share of targets inside the scenarios' [lower, upper] quantile interval.
+
+    actual [..., H], scenarios [..., N, H]; e.g. lower, upper = 0.1, 0.9 for the 10-90 % interval.
+    Quantiles at plotting positions p (N + 1) ("weibull"): then an outcome drawn like the
+    scenarios falls inside with probability upper - lower, where the usual p (N - 1) + 1 would
+    give 0.78, not 0.80, for the 10-90 % interval of 75 scenarios.
+    """
+    actual, scenarios = _scenario_pair(actual, scenarios)
+    lo, hi = np.quantile(scenarios, [lower, upper], axis=-2, method="weibull")
+    return float(np.mean((actual >= lo) & (actual <= hi)))
+
+
+PIT_BINS = 10
+
+
+def pit_histogram(actual, scenarios, bins=PIT_BINS):
+    """Counts [bins] of the randomised PIT of each target, spread exactly rather than drawn.
+
+    With N scenarios an outcome that exceeds r of them (and ties t) has a PIT uniform on
+    [r, r + t + 1] / (N + 1); each target adds that interval's share of each bin, so the counts sum
+    to the number of targets and are flat (in expectation) for a calibrated forecast.
+    """
+    actual, scenarios = _scenario_pair(actual, scenarios)
+    n = scenarios.shape[-2]
+    below = (scenarios < actual[..., None, :]).sum(axis=-2).ravel()
+    ties = (scenarios == actual[..., None, :]).sum(axis=-2).ravel()
+    a, b = below / (n + 1), (below + ties + 1) / (n + 1)
+    edges = np.linspace(0.0, 1.0, bins + 1)
+    overlap = np.clip(np.minimum(b[:, None], edges[1:]) - np.maximum(a[:, None], edges[:-1]), 0.0, None)
+    return (overlap / (b - a)[:, None]).sum(axis=0)
+
+
+def _scenario_pair(actual, scenarios):
+    actual, scenarios = np.asarray(actual, dtype=float), np.asarray(scenarios, dtype=float)
+    if scenarios.ndim < 2 or scenarios.shape[:-2] + scenarios.shape[-1:] != actual.shape:
+        raise ValueError(f"scenarios must be [..., N, H] for actual [..., H], got {scenarios.shape}, {actual.shape}")
+    return actual, scenarios
 
 
 def _w1_sets(a, b):
@@ -155,7 +193,9 @@ class ForecastTracker:
         self.end_step = end_step
         self._pending = {}  # origin -> _Pending
         self._last = None  # (origin, point, scenarios) of the previous forecast
-        self._sums = {name: 0.0 for name in ("mae", "mac_v", "mac_h", "es", "sdc_v", "sdc_h")}
+        self._sums = {name: 0.0 for name in ("mae", "mac_v", "mac_h", "es", "sdc_v", "sdc_h",
+                                              "coverage_80", "coverage_90")}
+        self._pit = np.zeros(PIT_BINS)
         self._counts = dict.fromkeys(self._sums, 0)
         self._lead_sums = np.zeros(0)
         self._lead_counts = np.zeros(0, dtype=int)
@@ -194,9 +234,13 @@ class ForecastTracker:
                 del self._pending[origin]
 
     def summary(self):
-        """Metrics so far: mae, mae_by_lead (list), mac_v, mac_h, es, sdc_v, sdc_h; None if none yet."""
+        """Metrics so far: mae, mae_by_lead (list), mac_v, mac_h, es, sdc_v, sdc_h, coverage_80
+        (10-90 % interval), coverage_90 (5-95 %) and pit (list: share of targets per PIT bin);
+        None (or an empty list) if none yet."""
         out = {name: self._sums[name] / n if n else None for name, n in self._counts.items()}
         out["mae_by_lead"] = (self._lead_sums / self._lead_counts).tolist()
+        total = self._pit.sum()
+        out["pit"] = (self._pit / total).tolist() if total else []
         return out
 
     def _add(self, name, value):
@@ -222,6 +266,9 @@ class ForecastTracker:
         self._add("mae", mae(actual, point))
         if entry.scenarios is not None:
             self._add("es", energy_score(actual, entry.scenarios))
+            self._add("coverage_80", interval_coverage(actual, entry.scenarios, 0.1, 0.9))
+            self._add("coverage_90", interval_coverage(actual, entry.scenarios, 0.05, 0.95))
+            self._pit += pit_histogram(actual, entry.scenarios)
         leads = point.shape[-1]
         if leads > len(self._lead_sums):
             self._lead_sums = np.pad(self._lead_sums, (0, leads - len(self._lead_sums)))

@@ -59,9 +59,10 @@ class MetricsService:
             out.update({k: v for k, v in self.kpis.result().items() if not _missing(v)})
         for prefix, tracker in (("", self.effective), ("issued_", self.issued)):
             summary = tracker.summary()
-            by_lead = summary.pop("mae_by_lead")
+            by_lead, pit = summary.pop("mae_by_lead"), summary.pop("pit")
             out.update({f"{prefix}{k}": v for k, v in summary.items() if not _missing(v)})
             out.update({f"{prefix}mae_lead_{i + 1}": v for i, v in enumerate(by_lead) if not _missing(v)})
+            out.update({f"{prefix}pit_{i}": v for i, v in enumerate(pit)})
         return out
 
 

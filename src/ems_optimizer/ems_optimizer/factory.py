@@ -21,7 +21,9 @@ def as_bool(value) -> bool:
     raise ValueError(f"switching_costs: expected true or false, got {value!r}")
 
 
-def make_planner(params: dict, n_buildings: int, n_scenarios: int = 1) -> Planner:
+def make_planner(params: dict, n_buildings: int) -> Planner:
+    """The planner for a config; its problem is built for the config's number of scenarios."""
+    n_scenarios = int(params.get("n_scenarios", 75)) if params.get("forecast") == "scenarios" else 1
     v_f, v_o = int(params.get("v_f", 1)), int(params.get("v_o", 1))
     if v_o > v_f:
         raise ValueError(f"v_o: {v_o} must be <= v_f ({v_f})")

@@ -1,14 +1,25 @@
 """Fixed Horizon Control battery schedule as one parametric CasADi problem (no ROS here).
 
 The LP of DESIGN.md section 5 is built once, symbolically in every input that changes from one
-solve to the next (forecast, prices, initial SOC, battery data, normalisers); each `solve` only
-evaluates the already-built solver with a new parameter vector and new variable bounds.
+solve to the next; each `solve` only evaluates the already-built solver with a new parameter
+vector and new variable bounds.
 
-Decision vector x = [c, d, soc, u_p, u_e, u_r] (each flattened row-major from the shapes below):
-  c, d, soc  (B, H)     charge / discharge (building side, kWh per hour), SOC at the end of hour t
-  u_p        (N, H)     epigraph of max(0, p_t * sum_b net[s, b, t])
-  u_e        (N, B, H)  epigraph of max(0, e_t * net[s, b, t])
-  u_r        (N, H)     epigraph of |sum_b net[s, :, t] - sum_b net[s, :, t-1]| (if lambda > 0)
+The scenario mean of the objective is a sum of convex piecewise-linear functions of few scalars
+(Y = district forecast, dY its hourly step, X = district battery energy, k_* = weight / base):
+  cost,    hour t:         sum_s k_p[s] p_t max(0, Y[s, t] + X_t)
+  carbon,  building b, t:  sum_s k_e[s] e_t max(0, yhat[s, b, t] + x[b, t])    x = c - d
+  ramping, hour t:         sum_s k_r[s] |dY[s, t] + X_t - X_{t-1}|
+Each such function with N breakpoints is exactly the maximum of its N + 1 affine pieces
+(`pwl_pieces`), so one epigraph variable with N + 1 rows per function replaces the one epigraph
+variable per scenario of the plain LP: the solver's KKT systems keep the size of one schedule
+whatever N is. Same LP, same optimum (tests/test_fhc.py checks it against the plain LP in HiGHS).
+
+Decision vector x = [c, d, soc, X, u_p, u_e, u_r] (each flattened row-major from these shapes):
+  c, d, soc  (B, H)  charge / discharge (building side, kWh per hour), SOC at the end of hour t
+  X          (H,)    sum_b (c - d)
+  u_p        (H,)    epigraph of the cost function of hour t
+  u_e        (B, H)  epigraph of the carbon function of building b in hour t
+  u_r        (H,)    epigraph of the ramping function of hour t (only if lambda > 0)
 Without switching costs the ramp epigraph is left out: a variable with no cost and no upper
 bound would send an interior-point solver's barrier term to infinity.
 """
@@ -46,7 +57,10 @@ _IPOPT_OPTS = {
 }
 _CONIC_OPTS = {
     # 250 iterations (PIQP's default) fell short on 2 of 8759 hours of a year; 1000 leaves margin.
-    "piqp": {"piqp.eps_abs": 1e-10, "piqp.eps_rel": 1e-12, "piqp.max_iter": 1000, "piqp.verbose": False},
+    # Condensing the inequalities into the KKT system keeps it the size of the schedule: ~15 %
+    # faster at 75 scenarios than the full KKT; 1e-9 is still far inside the 1e-6 objective gap.
+    "piqp": {"piqp.eps_abs": 1e-9, "piqp.eps_rel": 1e-10, "piqp.max_iter": 1000, "piqp.verbose": False,
+             "piqp.kkt_solver": "sparse_ldlt_ineq_cond"},
 }
 
 
@@ -89,9 +103,13 @@ class FhcProblem:
         self.solver, self.epsilon, self.power_curve = solver, float(epsilon), power_curve
         ramp = self.switching_weight > 0
 
-        # Parameter vector, in this order; `solve` fills it from the same names.
-        self._p_sizes = {"forecast": N * B * H, "price": H, "carbon": H, "prev": 1, "soc0": B,
-                         "eta": B, "power": B, "inv_capacity": B, "k_p": N, "k_e": N, "k_r": N}
+        # Parameter vector, in this order; `solve` fills it from the same names. Pieces j = 1..N
+        # of the cost and carbon functions (piece 0 is u >= 0, a bound); all N + 1 of the ramp's.
+        self._p_sizes = {"soc0": B, "eta": B, "power": B, "inv_capacity": B,
+                         "cost_slope": H * N, "cost_icpt": H * N,
+                         "carbon_slope": B * H * N, "carbon_icpt": B * H * N}
+        if ramp:
+            self._p_sizes.update(ramp_slope=H * (N + 1), ramp_icpt=H * (N + 1))
         p = ca.SX.sym("p", sum(self._p_sizes.values()))
         par, i = {}, 0
         for name, size in self._p_sizes.items():
@@ -103,40 +121,42 @@ class FhcProblem:
         def col(v):  # (B,) -> (B, H) repeated along the horizon
             return ca.repmat(v, 1, H)
 
-        x_sizes = [B * H] * 3 + [N * H, N * B * H] + ([N * H] if ramp else [])
+        def pieces(z, name, n):  # rows a_j z_i + b_j - u_i <= 0 for the functions i of z (flat)
+            a, b = mat(par[name + "_slope"], z.numel(), n), mat(par[name + "_icpt"], z.numel(), n)
+            return ca.vec((a * ca.repmat(z, 1, n) + b).T)
+
+        def epigraph(u, n):
+            return ca.vec(ca.repmat(u, 1, n).T)
+
+        x_sizes = [B * H] * 3 + [H, H, B * H] + ([H] if ramp else [])
         x = ca.SX.sym("x", sum(x_sizes))
         parts = ca.vertsplit(x, list(np.cumsum([0] + x_sizes)))
         c, d, soc = (mat(v, B, H) for v in parts[:3])
-        price, carbon = par["price"].T, par["carbon"].T
+        X, u_p, u_e = parts[3], parts[4], parts[5]
         eta = col(par["eta"])
         soc_prev = ca.horzcat(par["soc0"], soc[:, :-1])
 
-        g_eq = [ca.vec((soc - soc_prev - eta * c + d / eta).T)]
+        g_eq = [ca.vec((soc - soc_prev - eta * c + d / eta).T), ca.sum1(c - d).T - X]
         g_le = []  # each entry <= 0
         if power_curve:
             limit = col(par["power"]) * (CURVE_A - CURVE_B * soc_prev * col(par["inv_capacity"]))
             g_le += [ca.vec((c - limit).T), ca.vec((d - limit).T)]
-        f = self.epsilon * (ca.sumsqr(c) + ca.sumsqr(d))
-        forecast = mat(par["forecast"], N * B, H)
-        for s in range(N):
-            net = forecast[s * B:(s + 1) * B, :] + c - d
-            district = ca.sum1(net)
-            u_p = parts[3][s * H:(s + 1) * H].T
-            u_e = mat(parts[4][s * B * H:(s + 1) * B * H], B, H)
-            g_le += [ca.vec(price * district - u_p),
-                     ca.vec((ca.repmat(carbon, B, 1) * net - u_e).T)]
-            f += par["k_p"][s] * ca.sum2(u_p) + par["k_e"][s] * ca.sum1(ca.sum2(u_e))
-            if ramp:
-                u_r = parts[5][s * H:(s + 1) * H].T
-                step = district - ca.horzcat(par["prev"], district[:, :-1])
-                g_le += [ca.vec(step - u_r), ca.vec(-step - u_r)]
-                f += par["k_r"][s] * ca.sum2(u_r)
+        g_le += [pieces(X, "cost", N) - epigraph(u_p, N),
+                 pieces(ca.vec((c - d).T), "carbon", N) - epigraph(u_e, N)]
+        f = self.epsilon * (ca.sumsqr(c) + ca.sumsqr(d)) + ca.sum1(u_p) + ca.sum1(u_e)
+        if ramp:
+            u_r = parts[6]
+            step = X - ca.vertcat(0, X[:-1])
+            g_le += [pieces(step, "ramp", N + 1) - epigraph(u_r, N + 1)]
+            f += ca.sum1(u_r)
         g = ca.vertcat(*g_eq, *g_le)
-        n_eq = B * H
+        n_eq = B * H + H
         self._lbg = np.concatenate([np.zeros(n_eq), np.full(g.numel() - n_eq, -np.inf)])
         self._ubg = np.zeros(g.numel())
         self._nx = x.numel()
         self._x0 = np.zeros(self._nx)
+        self._lbx = np.zeros(self._nx)
+        self._lbx[3 * B * H:3 * B * H + H] = -np.inf  # X is free (within +-sum of power)
 
         problem = {"x": x, "p": p, "f": f, "g": g}
         if solver == "ipopt":
@@ -145,15 +165,22 @@ class FhcProblem:
             opts = {"print_time": False, "error_on_fail": False, **_CONIC_OPTS[solver]}
             self._solver = ca.qpsol("fhc", solver, problem, opts)
 
+    def with_scenarios(self, n_scenarios: int) -> "FhcProblem":
+        """The same problem for another number of scenarios (built anew)."""
+        if n_scenarios == self.n_scenarios:
+            return self
+        return FhcProblem(self.n_buildings, self.horizon, n_scenarios, self.switching_weight,
+                          self.solver, self.epsilon, self.power_curve)
+
     def solve(self, soc0, capacity, nominal_power, efficiency, forecast, weights, price, carbon,
               prev_district_net: float) -> FhcSolution:
         """Plan the next `horizon` hours.
 
         forecast[s, b, t] is scenario s's uncontrollable net load of building b in hour t (kWh);
         weights[s] > 0 its weight in the objective (1/N for equiprobable scenarios);
-        prev_district_net the last measured district net consumption (the ramp before hour 0).
-        soc0 is clipped into [0, capacity]: capacity fade can leave SOC a hair above capacity.
-        A solver failure is reported in `status`, never raised.
+        price and carbon >= 0; prev_district_net the last measured district net consumption
+        (the ramp before hour 0). soc0 is clipped into [0, capacity]: capacity fade can leave
+        SOC a hair above capacity. A solver failure is reported in `status`, never raised.
         """
         B, H, N = self.n_buildings, self.horizon, self.n_scenarios
         soc0, capacity, power, eta = (_array(name, v, (B,)) for name, v in (
@@ -166,23 +193,35 @@ class FhcProblem:
         _positive("capacity", capacity)
         _positive("nominal_power", nominal_power)
         _positive("weights", weights)
+        for name, v in (("price", price), ("carbon", carbon)):
+            if np.any(v < 0):  # the pieces of max(0, p * net) assume p >= 0
+                raise ValueError(f"{name}: expected values >= 0, got {v.min()}")
         if np.any(eta <= 0) or np.any(eta > 1):
             raise ValueError(f"efficiency: expected values in (0, 1], got {eta}")
         soc0 = np.clip(soc0, 0.0, capacity)
 
         base_p, base_e, base_r = (np.where(np.abs(v) < 1e-12, 1.0, v) for v in
                                   lp_terms(forecast, price, carbon, prev))
-        values = {"forecast": forecast.ravel(), "price": price, "carbon": carbon, "prev": [prev],
-                  "soc0": soc0, "eta": eta, "power": power, "inv_capacity": 1.0 / capacity,
-                  "k_p": weights / base_p, "k_e": weights / base_e,
-                  "k_r": self.switching_weight * weights / base_r}
-        p = np.concatenate([np.asarray(values[k], float) for k in self._p_sizes])
+        district = forecast.sum(axis=1)  # (N, H)
+        values = {"soc0": soc0, "eta": eta, "power": power, "inv_capacity": 1.0 / capacity}
+        values["cost_slope"], values["cost_icpt"] = pwl_pieces(
+            price[:, None] * (weights / base_p), district.T)
+        values["carbon_slope"], values["carbon_icpt"] = pwl_pieces(
+            carbon[None, :, None] * (weights / base_e), forecast.transpose(1, 2, 0))
+        if "ramp_slope" in self._p_sizes:
+            k_r = self.switching_weight * weights / base_r
+            steps = np.diff(district, axis=1, prepend=prev).T  # (H, N)
+            values["ramp_slope"], values["ramp_icpt"] = pwl_pieces(2.0 * k_r, steps, first=True)
+            values["ramp_slope"] -= k_r.sum()
+            values["ramp_icpt"] -= (steps @ k_r)[:, None]
+        p = np.concatenate([np.asarray(values[k], float).ravel() for k in self._p_sizes])
         ubx = np.full(self._nx, np.inf)
         ubx[:2 * B * H] = np.tile(np.repeat(power, H), 2)
         ubx[2 * B * H:3 * B * H] = np.repeat(capacity, H)
 
         start = time.perf_counter()
-        result = self._solver(x0=self._x0, p=p, lbx=0.0, ubx=ubx, lbg=self._lbg, ubg=self._ubg)
+        result = self._solver(x0=self._x0, p=p, lbx=self._lbx, ubx=ubx, lbg=self._lbg,
+                              ubg=self._ubg)
         solve_time = time.perf_counter() - start
         stats = self._solver.stats()
         xs = np.asarray(result["x"]).ravel()
@@ -195,6 +234,25 @@ class FhcProblem:
         objective = float(weights @ (terms[0] / base_p + terms[1] / base_e
                                      + self.switching_weight * terms[2] / base_r))
         return FhcSolution(energy, soc, objective, status, solve_time, self.solver)
+
+
+def pwl_pieces(weights: np.ndarray, offsets: np.ndarray, first: bool = False):
+    """Affine pieces of f(z) = sum_s weights[..., s] * max(0, offsets[..., s] + z).
+
+    f is convex and piecewise linear with breakpoints at -offsets; on the j-th interval (from the
+    left) exactly the j scenarios with the largest offsets contribute, so piece j is
+    slope_j = sum of their weights, intercept_j = sum of weight * offset, and f = max_j piece_j.
+    Returns (slopes, intercepts), each (..., N): pieces 1..N, or (..., N + 1) with piece 0
+    (0, 0) when `first`. `weights` broadcasts against `offsets` (all weights >= 0).
+    """
+    order = np.argsort(-offsets, axis=-1, kind="stable")
+    o = np.take_along_axis(offsets, order, axis=-1)
+    w = np.take_along_axis(np.broadcast_to(weights, offsets.shape), order, axis=-1)
+    slopes, intercepts = np.cumsum(w, axis=-1), np.cumsum(w * o, axis=-1)
+    if first:
+        pad = [(0, 0)] * (offsets.ndim - 1) + [(1, 0)]
+        slopes, intercepts = np.pad(slopes, pad), np.pad(intercepts, pad)
+    return slopes, intercepts
 
 
 def lp_terms(net: np.ndarray, price: np.ndarray, carbon: np.ndarray, prev_district_net: float):

@@ -60,8 +60,7 @@ class OptimizerNode(Node):
             return
         if self.planner is None:
             self.building_ids = list(msg.building_ids)
-            n_scenarios = 1 if self.params["forecast"] != "scenarios" else int(self.params["n_scenarios"])
-            self.planner = make_planner(self.params, len(self.building_ids), n_scenarios)
+            self.planner = make_planner(self.params, len(self.building_ids))
             for fc in self.early_forecasts:
                 self.on_forecast(fc)
             self.early_forecasts.clear()

@@ -72,7 +72,8 @@ class PlanResult:
 
 class Planner:
     """``model_efficiency``: the one-way efficiency the FHC model plans with; 0 means the square
-    root of the round-trip efficiency the community reports."""
+    root of the round-trip efficiency the community reports. A forecast with another number of
+    scenarios than ``problem`` has is planned with a sibling problem, built once on first use."""
 
     def __init__(self, problem: FhcProblem, v_o: int, first_step: int, model_efficiency: float = 0.0):
         if v_o < 1:
@@ -81,6 +82,7 @@ class Planner:
             raise ValueError(f"model_efficiency: expected 0 (from the community) or a value in (0, 1], got {model_efficiency}")
         self.model_efficiency = float(model_efficiency)
         self.problem = problem
+        self._problems = {problem.n_scenarios: problem}
         self.v_o = int(v_o)
         self.first_step = int(first_step)
         self.forecasts: list[EffectiveForecast] = []
@@ -130,7 +132,10 @@ class Planner:
         self.pending = None
         lead = state.step - forecast.origin_step
         h = self.horizon
-        solution = self.problem.solve(
+        n = forecast.scenarios.shape[0]
+        if n not in self._problems:
+            self._problems[n] = self.problem.with_scenarios(n)
+        solution = self._problems[n].solve(
             soc0=state.soc_kwh,
             capacity=state.capacity_kwh,
             nominal_power=state.nominal_power_kw,

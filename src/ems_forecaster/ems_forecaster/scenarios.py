@@ -1,0 +1,185 @@
+"""Scenario generators: N equiprobable scenarios [N, B, L] around a point forecast [B, L]. Pure core.
+
+Every draw at origin k uses its own generator seeded by (seed, k), so a run's scenarios depend only
+on the seed and the origin, never on how many forecasts came before (graph == in-process, any v_F).
+
+- ``gaussian_proportional`` (the study's): y_hat + N(0, sigma_h |y_hat_h|), independent across
+  leads and buildings, sigma = 1.05 [0.35, 0.38, 0.40, 0.40, ...].
+- ``residual_trajectories`` (ours): whole 24-lead error trajectories of the forecaster on the
+  in-sample buildings, each measured with a model that never saw that building (cross-fitting by
+  building, :func:`fit_residual_library`), in units of the building's mean load of the past week.
+  A scenario draws one in-sample day with the origin's hour of day and, for each building, one
+  in-sample building's trajectory of that day, scaled by the building's own level: errors keep
+  their correlation across leads (an error in the morning persists), their daily shape (solar
+  hours) and, across buildings, the weather they shared that day.
+- ``perfect``: every scenario is the point forecast itself (used with the perfect forecaster: the
+  real future, the oracle bound).
+"""
+from __future__ import annotations
+
+import pathlib
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from .features import WINDOW
+
+GENERATORS = ("gaussian_proportional", "residual_trajectories", "perfect")
+STUDY_SIGMA = 1.05 * np.array([0.35, 0.38, 0.40])  # lead 1, 2, then 0.40 for lead >= 3 (x 1.05)
+
+
+class GaussianProportional:
+    name = "gaussian_proportional"
+
+    def __init__(self, n_scenarios: int, seed: int = 0):
+        self.n_scenarios, self.seed = _check_n(n_scenarios), int(seed)
+
+    @staticmethod
+    def sigma(n_leads: int) -> np.ndarray:
+        return np.concatenate([STUDY_SIGMA, np.full(max(0, n_leads - 3), STUDY_SIGMA[-1])])[:n_leads]
+
+    def draw(self, origin: int, point: np.ndarray, level: np.ndarray | None = None) -> np.ndarray:
+        point = _check_point(point)
+        rng = np.random.default_rng([self.seed, int(origin)])
+        noise = rng.standard_normal((self.n_scenarios,) + point.shape)
+        return point + noise * self.sigma(point.shape[1]) * np.abs(point)
+
+
+class PerfectScenarios:
+    name = "perfect"
+
+    def __init__(self, n_scenarios: int, seed: int = 0):
+        self.n_scenarios, self.seed = _check_n(n_scenarios), int(seed)
+
+    def draw(self, origin: int, point: np.ndarray, level: np.ndarray | None = None) -> np.ndarray:
+        return np.repeat(_check_point(point)[np.newaxis], self.n_scenarios, axis=0)
+
+
+class ResidualLibrary:
+    """Normalised error trajectories residuals[o, k, lead] = (actual - forecast) / level of in-sample
+    building k at origin origins[o] (data row = hour of the year, shared by every phase)."""
+
+    def __init__(self, origins: np.ndarray, residuals: np.ndarray):
+        origins, residuals = np.asarray(origins, np.int64), np.asarray(residuals, float)
+        if residuals.ndim != 3 or residuals.shape[0] != origins.shape[0]:
+            raise ValueError(f"residuals: expected [origins, buildings, leads], got {residuals.shape}")
+        if not np.all(np.isfinite(residuals)):
+            raise ValueError("residuals: non-finite values")
+        self.origins, self.residuals = origins, residuals
+        self._by_hour = [np.flatnonzero(origins % 24 == h) for h in range(24)]
+
+    @property
+    def n_leads(self) -> int:
+        return self.residuals.shape[2]
+
+    def candidates(self, origin: int) -> np.ndarray:
+        """Library rows whose origin has the same hour of day as ``origin``."""
+        return self._by_hour[int(origin) % 24]
+
+    def save(self, path) -> None:
+        np.savez_compressed(path, origins=self.origins, residuals=self.residuals)
+
+    @classmethod
+    def load(cls, path) -> "ResidualLibrary":
+        with np.load(path) as f:
+            return cls(f["origins"], f["residuals"])
+
+
+class ResidualTrajectories:
+    name = "residual_trajectories"
+
+    def __init__(self, library: ResidualLibrary, n_scenarios: int, seed: int = 0):
+        self.library, self.n_scenarios, self.seed = library, _check_n(n_scenarios), int(seed)
+
+    def draw(self, origin: int, point: np.ndarray, level: np.ndarray | None = None) -> np.ndarray:
+        point = _check_point(point)
+        n_buildings, n_leads = point.shape
+        if level is None or np.shape(level) != (n_buildings,):
+            raise ValueError(f"level: expected the {n_buildings} buildings' load levels, got {level!r}")
+        if n_leads > self.library.n_leads:
+            raise ValueError(f"n_leads: {n_leads} beyond the library's {self.library.n_leads} leads")
+        rng = np.random.default_rng([self.seed, int(origin)])
+        rows = self.library.candidates(origin)
+        days = rng.choice(rows, self.n_scenarios, replace=self.n_scenarios > rows.size)
+        donors = rng.integers(0, self.library.residuals.shape[1], (self.n_scenarios, n_buildings))
+        errors = self.library.residuals[days[:, None], donors, :n_leads]  # [N, B, L]
+        return point + errors * np.asarray(level, float)[:, None]
+
+
+def make_generator(name: str, n_scenarios: int, seed: int = 0, library: ResidualLibrary | None = None):
+    if name == "gaussian_proportional":
+        return GaussianProportional(n_scenarios, seed)
+    if name == "perfect":
+        return PerfectScenarios(n_scenarios, seed)
+    if name == "residual_trajectories":
+        if library is None:
+            raise ValueError("generator: residual_trajectories needs a residual library")
+        return ResidualTrajectories(library, n_scenarios, seed)
+    raise ValueError(f"generator: unknown {name!r}; choose one of {', '.join(GENERATORS)}")
+
+
+def fit_residual_library(model, phase: str = "1", progress: bool = True) -> ResidualLibrary:
+    """Cross-fit the in-sample error trajectories of ``model``'s recipe, one building out at a time.
+
+    For each in-sample building k a model with ``model``'s settings is trained on the others and
+    run (online corrections included, exactly as the online forecaster) on k alone, so each
+    trajectory is an out-of-building error, as the forecaster makes on new buildings.
+    """
+    from ems_sim.dataset import EXOGENOUS_COLUMNS, load_phase
+
+    data = load_phase(phase)
+    load, solar, exog = data.non_shiftable_load_kwh, data.solar_generation_kwh, data.exogenous
+    net = load - solar
+    n_rows, n_buildings = net.shape
+    leads = model.n_leads
+    origins = np.arange(WINDOW, n_rows - leads + 1)
+    out = np.empty((origins.size, n_buildings, leads))
+    level = _week_mean(load, origins)  # [O, B]
+    for k in tqdm(range(n_buildings), desc="residual library (building out)", disable=not progress):
+        others = [b for b in range(n_buildings) if b != k]
+        fold = model.unfitted_copy().fit(load[:, others], solar[:, others], exog, EXOGENOUS_COLUMNS,
+                                         progress=False)
+        forecast = fold.predict_origins(load[:, [k]], solar[:, [k]], exog, origins, leads)[:, 0]
+        actual = net[origins[:, None] + np.arange(leads), k]
+        out[:, k] = (actual - forecast) / level[:, k, None]
+    return ResidualLibrary(origins, out)
+
+
+def residual_library_path(model_path) -> pathlib.Path:
+    path = pathlib.Path(model_path)
+    return path.with_name(path.stem + ".residuals.npz")
+
+
+def load_or_fit_library(model, model_path, progress: bool = True) -> ResidualLibrary:
+    """The library beside the model file, fitted and saved first if missing."""
+    path = residual_library_path(model_path)
+    if path.exists():
+        library = ResidualLibrary.load(path)
+        if library.n_leads >= model.n_leads:
+            return library
+    library = fit_residual_library(model, progress=progress)
+    library.save(path)
+    return library
+
+
+def _week_mean(load: np.ndarray, origins: np.ndarray) -> np.ndarray:
+    """Mean load of the WINDOW hours before each origin [O, B], floored like the model's level."""
+    from .model import MIN_LEVEL_KWH
+
+    csum = np.vstack([np.zeros((1, load.shape[1])), np.cumsum(load, axis=0)])
+    return np.maximum((csum[origins] - csum[origins - WINDOW]) / WINDOW, MIN_LEVEL_KWH)
+
+
+def _check_n(n: int) -> int:
+    if int(n) < 1:
+        raise ValueError(f"n_scenarios: must be >= 1, got {n}")
+    return int(n)
+
+
+def _check_point(point) -> np.ndarray:
+    point = np.asarray(point, float)
+    if point.ndim != 2:
+        raise ValueError(f"point: expected [buildings, leads], got shape {point.shape}")
+    if not np.all(np.isfinite(point)):
+        raise ValueError("point: non-finite values")
+    return point

@@ -1,0 +1,144 @@
+"""Scenario generators: seeded and reproducible, the study's noise model, our residual trajectories."""
+import numpy as np
+import pytest
+
+from ems_forecaster.factory import make_forecast_service
+from ems_forecaster.model import NetLoadForecaster
+from ems_forecaster.scenarios import (
+    GaussianProportional, PerfectScenarios, ResidualLibrary, ResidualTrajectories, fit_residual_library,
+    make_generator, residual_library_path)
+from ems_forecaster.service import ForecastService
+from ems_forecaster.training import train_from_phase
+from ems_sim.dataset import EXOGENOUS_COLUMNS, load_phase
+
+SMALL = dict(n_estimators=10, num_leaves=7, min_data_in_leaf=50, num_threads=1)
+
+
+def test_gaussian_proportional_is_the_study_noise_model():
+    sigma = GaussianProportional.sigma(24)
+    np.testing.assert_allclose(sigma[:4], 1.05 * np.array([0.35, 0.38, 0.40, 0.40]))
+    assert np.all(sigma[3:] == sigma[3]) and sigma.shape == (24,)
+    point = np.array([[2.0, -1.0, 0.0, 4.0]])
+    scen = GaussianProportional(20000, seed=3).draw(5, point)
+    assert scen.shape == (20000, 1, 4)
+    np.testing.assert_allclose(scen.mean(axis=0)[0], point[0], atol=0.02)
+    np.testing.assert_allclose(scen.std(axis=0)[0], sigma[:4] * np.abs(point[0]), rtol=0.02)
+    assert np.all(scen[:, 0, 2] == 0.0)  # noise proportional to |y_hat|: none on a zero forecast
+
+
+def test_draws_depend_on_seed_and_origin_only():
+    point = np.random.default_rng(0).normal(size=(3, 6))
+    lib = _synthetic_library()
+    for gen in (GaussianProportional(7, seed=1), ResidualTrajectories(lib, 7, seed=1)):
+        other = type(gen)(7, seed=2) if isinstance(gen, GaussianProportional) else ResidualTrajectories(lib, 7, 2)
+        a = gen.draw(30, point, np.ones(3))
+        gen.draw(31, point, np.ones(3))  # an intermediate draw must not shift the next one
+        np.testing.assert_array_equal(gen.draw(30, point, np.ones(3)), a)
+        assert not np.array_equal(gen.draw(31, point, np.ones(3)), a)
+        assert not np.array_equal(other.draw(30, point, np.ones(3)), a)
+
+
+def test_perfect_scenarios_are_copies():
+    point = np.arange(6.0).reshape(2, 3)
+    scen = PerfectScenarios(4).draw(0, point)
+    assert scen.shape == (4, 2, 3) and np.all(scen == point)
+
+
+def _synthetic_library(days=30, donors=3, leads=6):
+    """Each trajectory is constant across leads, equal to 100 * hour-of-day + donor + day / 1000."""
+    origins = np.arange(200, 200 + 24 * days)
+    base = (100.0 * (origins % 24))[:, None] + np.arange(donors)[None, :]
+    base = base + (np.arange(origins.size) // 24 / 1000.0)[:, None]
+    return ResidualLibrary(origins, np.repeat(base[:, :, None], leads, axis=2))
+
+
+def test_residual_trajectories_keep_hour_of_day_level_and_lead_correlation():
+    lib = _synthetic_library()
+    point = np.zeros((4, 5))
+    level = np.array([1.0, 2.0, 0.5, 3.0])
+    scen = ResidualTrajectories(lib, 20, seed=0).draw(24 * 100 + 7, point, level)  # hour of day 7
+    assert scen.shape == (20, 4, 5)
+    errors = scen / level[None, :, None]
+    assert np.all(np.floor(errors / 100.0) == 7)  # only trajectories of origins at hour 7
+    np.testing.assert_allclose(errors, errors[..., :1].repeat(5, axis=2))  # whole trajectories
+    days = np.round((errors[:, :, 0] % 1) * 1000)
+    assert np.all(days == days[:, :1])  # one day per scenario, shared by all buildings
+    assert len(np.unique(days[:, 0])) == 20  # distinct days while the library has enough
+
+
+def test_residual_trajectories_reject_bad_input():
+    gen = ResidualTrajectories(_synthetic_library(leads=6), 5)
+    with pytest.raises(ValueError, match="level"):
+        gen.draw(0, np.zeros((2, 4)), None)
+    with pytest.raises(ValueError, match="n_leads"):
+        gen.draw(0, np.zeros((2, 7)), np.ones(2))
+    with pytest.raises(ValueError, match="point: non-finite"):
+        gen.draw(0, np.full((2, 4), np.nan), np.ones(2))
+    with pytest.raises(ValueError, match="generator: unknown"):
+        make_generator("bootstrap", 5)
+    with pytest.raises(ValueError, match="residual library"):
+        make_generator("residual_trajectories", 5)
+    with pytest.raises(ValueError, match="residuals: non-finite"):
+        ResidualLibrary(np.arange(2), np.full((2, 1, 3), np.nan))
+
+
+def test_library_is_cross_fitted_one_building_out(tmp_path):
+    """Building k's trajectories come from a model trained on the other in-sample buildings only."""
+    model = NetLoadForecaster(2, seed=0, **SMALL)
+    lib = fit_residual_library(model, phase="1", progress=False)
+    data = load_phase("1")
+    assert lib.residuals.shape == (data.n_hours - 168 - 1, 5, 2)
+    others = [b for b in data.building_ids if b != "Building_3"]
+    fold = train_from_phase("1", others, n_leads=2, seed=0, progress=False, **SMALL)
+    k = data.building_ids.index("Building_3")
+    forecast = fold.predict_origins(data.non_shiftable_load_kwh[:, [k]], data.solar_generation_kwh[:, [k]],
+                                    data.exogenous, lib.origins, 2)[:, 0]
+    net = data.uncontrollable_net_load_kwh[:, k]
+    actual = net[lib.origins[:, None] + np.arange(2)]
+    load = data.non_shiftable_load_kwh[:, k]
+    level = np.maximum([load[o - 168:o].mean() for o in lib.origins], 0.05)
+    np.testing.assert_allclose(lib.residuals[:, k], (actual - forecast) / level[:, None], rtol=1e-9, atol=1e-9)
+    path = tmp_path / "lib.npz"
+    lib.save(path)
+    np.testing.assert_array_equal(ResidualLibrary.load(path).residuals, lib.residuals)
+
+
+def test_service_issues_equiprobable_scenarios():
+    class Constant:
+        def observe(self, *args):
+            pass
+
+        def forecast(self, origin, n):
+            return np.ones((2, n))
+
+    service = ForecastService(Constant(), v_f=2, horizon=3, first_step=1, method="x",
+                              generator=GaussianProportional(6, seed=0))
+    fc = service.on_observation(1, [1, 1], [0, 0], np.zeros(len(EXOGENOUS_COLUMNS)))
+    assert fc.scenarios.shape == (6, 2, 4) and fc.point.shape == (2, 4)
+    np.testing.assert_allclose(fc.weights, np.full(6, 1 / 6))
+    assert service.on_observation(2, [1, 1], [0, 0], np.zeros(len(EXOGENOUS_COLUMNS))) is None
+
+
+def test_factory_perfect_generator_and_residual_library_beside_the_model(tmp_path):
+    params = dict(phase="3", buildings="", start_step=0, v_f=1, horizon=4, seed=0, n_scenarios=3)
+    perfect = make_forecast_service({**params, "forecast": "scenarios", "generator": "perfect"})
+    data = load_phase("3")
+    for step in range(1, 4):
+        fc = perfect.on_observation(step, data.non_shiftable_load_kwh[step - 1], data.solar_generation_kwh[step - 1],
+                                    data.exogenous[step - 1])
+    truth = data.uncontrollable_net_load_kwh[3:7].T
+    np.testing.assert_allclose(fc.point, truth)
+    assert fc.scenarios.shape == (3, 7, 4) and np.all(fc.scenarios == truth)
+
+    model = train_from_phase("1", n_leads=4, seed=0, progress=False, **SMALL)
+    model_file = tmp_path / "m.pkl"
+    model.save(model_file)
+    _synthetic_library(leads=4).save(residual_library_path(model_file))  # found beside the model
+    service = make_forecast_service({**params, "forecast": "scenarios", "generator": "residual_trajectories",
+                                     "model_path": str(model_file)}, progress=False)
+    for step in range(1, 4):
+        fc = service.on_observation(step, data.non_shiftable_load_kwh[step - 1], data.solar_generation_kwh[step - 1],
+                                    data.exogenous[step - 1])
+    assert fc.method == "lgbm+linear/residual_trajectories"
+    errors = (fc.scenarios - fc.point) / service.level()[None, :, None]
+    assert np.all(np.floor(errors / 100.0) == 3)  # origin 3: the library's hour-3 trajectories
