@@ -2,15 +2,20 @@
 
     source scripts/env.sh
     python benchmarks/bench_fhc.py --run runs/main --instances 30
+    python benchmarks/bench_fhc.py --run runs/stochastic --instances 20   # 7 x 75 x 24
 
 Instances are the optimiser's real inputs, read back from the run's bag (observation + the forecast
-of the same hour). Each is solved by FhcProblem with each CasADi solver (built once, re-solved)
-and, as the reference, as the independently written LP of tests/reference_lp.py by HiGHS
-(timing only linprog). Prints median ms per solve, the ratio to HiGHS, and the largest objective gap.
+of the same hour, all its scenarios). Each is solved by FhcProblem with each CasADi solver (built
+once, re-solved) and, as the reference, as the independently written plain LP of
+tests/reference_lp.py (one epigraph variable per scenario and term) by scipy's HiGHS, with its
+default choice of method and with its interior point method (timing only linprog). Prints median
+ms per solve, the ratio to the faster HiGHS method, the largest objective gap, and the run's own
+closed-loop wall time and solver share from its kpis.json.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import pathlib
 import sys
 import time
@@ -63,18 +68,25 @@ def main() -> None:
     insts = instances_from_bag(pathlib.Path(args.run) / "bag", args.instances)
     n, b, h = insts[0]["forecast"].shape
 
-    highs_ms, highs_obj = [], []
-    for inst in insts:
-        lp = build_reference_lp(inst["soc0"], inst["capacity"], inst["nominal_power"], inst["efficiency"],
-                                inst["forecast"], inst["weights"], inst["price"], inst["carbon"],
-                                inst["prev_district_net"], SWITCHING_WEIGHT, True)
-        t0 = time.perf_counter()
-        res = scipy.optimize.linprog(**lp, method="highs")
-        highs_ms.append(1e3 * (time.perf_counter() - t0))
-        highs_obj.append(res.fun)
+    refs = {}  # method -> (ms, objectives)
+    for method in ("highs", "highs-ipm"):
+        ms, obj = [], []
+        for inst in insts:
+            lp = build_reference_lp(inst["soc0"], inst["capacity"], inst["nominal_power"], inst["efficiency"],
+                                    inst["forecast"], inst["weights"], inst["price"], inst["carbon"],
+                                    inst["prev_district_net"], SWITCHING_WEIGHT, True)
+            t0 = time.perf_counter()
+            res = scipy.optimize.linprog(**lp, method=method)
+            ms.append(1e3 * (time.perf_counter() - t0))
+            obj.append(res.fun)
+        refs[method] = (ms, obj)
+    best = min(refs, key=lambda m: np.median(refs[m][0]))
+    highs_ms, highs_obj = refs[best]
     print(f"{len(insts)} instances from {args.run}: B={b}, H={h}, N={n}, with switching costs")
-    print(f"{'solver':10} {'median ms':>10} {'p90 ms':>8} {'vs HiGHS':>9} {'max rel gap':>12}")
-    print(f"{'HiGHS LP':10} {np.median(highs_ms):10.2f} {np.percentile(highs_ms, 90):8.2f} {1.0:9.2f} {'(reference)':>12}")
+    print(f"{'solver':12} {'median ms':>10} {'p90 ms':>9} {'vs HiGHS':>9} {'max rel gap':>12}")
+    for method, (ms, _) in refs.items():
+        print(f"{method:12} {np.median(ms):10.2f} {np.percentile(ms, 90):9.2f} "
+              f"{np.median(highs_ms) / np.median(ms):8.2f}x {'(reference)' if method == best else '':>12}")
     for solver in args.solvers.split(","):
         problem = FhcProblem(b, h, n, SWITCHING_WEIGHT, solver=solver)
         ms, gaps = [], []
@@ -83,7 +95,12 @@ def main() -> None:
             ms.append(1e3 * sol.solve_time_s)
             gaps.append(abs(sol.objective - ref) / max(abs(ref), 1e-12))
         speedup = np.median(highs_ms) / np.median(ms)
-        print(f"{solver:10} {np.median(ms):10.2f} {np.percentile(ms, 90):8.2f} {speedup:8.2f}x {max(gaps):12.2e}")
+        print(f"{solver:12} {np.median(ms):10.2f} {np.percentile(ms, 90):9.2f} {speedup:8.2f}x {max(gaps):12.2e}")
+    kpis = pathlib.Path(args.run) / "kpis.json"
+    if kpis.exists():
+        t = json.loads(kpis.read_text())["timings"]
+        print(f"closed loop of {args.run} ({json.loads(kpis.read_text())['mode']}): {t['wall_s']:.0f} s wall, "
+              f"solver {t['solve_s']:.0f} s ({100 * t['solve_s'] / t['wall_s']:.0f} %) over {t['n_solves']} solves")
 
 
 if __name__ == "__main__":

@@ -38,7 +38,7 @@ def _run(args) -> int:
         params = write_node_params(out, {**cfg, "bag_path": str(bag), "timeseries_path": str(raw_ts)})
         timings = run_graph_processes(params, out / "logs", cfg["hours"], cfg["start_step"], not args.quiet)
         summary = read_run_bag(bag, cfg["start_step"])
-        timings["bag_messages"] = summary["counts"]
+        timings.update(bag_messages=summary["counts"], solve_s=summary["solve_s"], n_solves=summary["n_solves"])
         end = cfg["start_step"] + cfg["hours"]
         if summary["metrics_step"] != end:
             print(f"ems: warning: the bag's newest metrics report is of hour {summary['metrics_step']}, "
@@ -56,7 +56,7 @@ def _report(args) -> int:
     """Redraw a run folder's figures from its timeseries.csv, kpis.json and (if there) bag."""
     import pandas as pd
 
-    from .report import plot_report
+    from .report import plot_figures
 
     out = pathlib.Path(args.dir)
     result = json.loads((out / "kpis.json").read_text())
@@ -65,7 +65,7 @@ def _report(args) -> int:
         from .bag_summary import read_run_bag
 
         forecasts = read_run_bag(out / "bag", result["config"]["start_step"])["forecasts"]
-    plot_report(out / "report.png", pd.read_csv(out / "timeseries.csv"), result, forecasts)
+    plot_figures(out, pd.read_csv(out / "timeseries.csv"), result, forecasts)
     print(out / "report.png")
     return 0
 

@@ -63,9 +63,9 @@ def write_outputs(out: pathlib.Path, cfg: dict, ts: pd.DataFrame, report: dict, 
     }
     (out / "kpis.json").write_text(json.dumps(result, indent=2, default=_jsonable))
     save_config(out, cfg)
-    from .report import plot_report
+    from .report import plot_figures
 
-    plot_report(out / "report.png", ts, result, forecasts)
+    plot_figures(out, ts, result, forecasts)
     return result
 
 

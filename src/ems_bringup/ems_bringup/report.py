@@ -1,4 +1,5 @@
-"""report.png: net load with and without the EMS, SOC, a forecast fan chart and the KPIs."""
+"""A run's figures: report.png (net load with and without the EMS, SOC, a forecast fan chart, the
+KPIs) and, for scenario forecasts, calibration.png (PIT histograms, interval coverage)."""
 from __future__ import annotations
 
 import matplotlib
@@ -12,6 +13,12 @@ FAN_EVERY_H = 12  # the fan chart shows the forecasts issued every 12 h from the
 
 def is_fan_origin(origin: int, start: int) -> bool:
     return (origin - start) % FAN_EVERY_H == 0
+
+
+def plot_figures(out, ts, result, forecasts: dict | None = None) -> None:
+    """Every figure of a run folder."""
+    plot_report(out / "report.png", ts, result, forecasts)
+    plot_calibration(out / "calibration.png", result)
 
 
 def plot_report(path, ts, result, forecasts: dict | None = None, week_start: int | None = None) -> None:
@@ -66,3 +73,39 @@ def plot_report(path, ts, result, forecasts: dict | None = None, week_start: int
            xlim=(0, max(1.2, max(kpis.values()) * 1.15)))
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def plot_calibration(path, result) -> bool:
+    """calibration.png for a scenario run: PIT histograms and interval coverage against nominal.
+
+    Returns False (and draws nothing) when the run has no scenario metrics.
+    """
+    groups = {g: result["forecast"].get(g, {}) for g in ("effective", "issued")}
+    if not any(s.get("pit") for s in groups.values()):
+        return False
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5), constrained_layout=True)
+    ax = axes[0]
+    width = 0.4
+    for i, (group, summary) in enumerate(groups.items()):
+        pit = np.asarray(summary.get("pit") or [])
+        if pit.size:
+            centres = (np.arange(pit.size) + 0.5) / pit.size
+            ax.bar(centres + (i - 0.5) * width / pit.size, pit * pit.size, width / pit.size, label=group)
+    ax.axhline(1.0, color="k", lw=0.8, ls="--", label="calibrated")
+    ax.set(title="PIT histogram (flat = calibrated; U = too narrow, hump = too wide)", xlabel="PIT",
+           ylabel="density", xlim=(0, 1))
+    ax.legend()
+    ax = axes[1]
+    nominal = {"coverage_80": 0.8, "coverage_90": 0.9}
+    x = np.arange(len(nominal))
+    for i, (group, summary) in enumerate(groups.items()):
+        values = [summary.get(k, np.nan) for k in nominal]
+        ax.bar(x + (i - 0.5) * 0.35, values, 0.35, label=group)
+    ax.scatter(x, list(nominal.values()), color="k", marker="_", s=800, zorder=3, label="nominal")
+    es = groups["effective"].get("es")
+    ax.set(title="Interval coverage" + (f"   (ES {es:.3f})" if es is not None else ""),
+           xticks=x, xticklabels=["10-90 %", "5-95 %"], ylim=(0, 1))
+    ax.legend()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
