@@ -98,9 +98,11 @@ def main() -> None:
         print(f"{solver:12} {np.median(ms):10.2f} {np.percentile(ms, 90):9.2f} {speedup:8.2f}x {max(gaps):12.2e}")
     kpis = pathlib.Path(args.run) / "kpis.json"
     if kpis.exists():
-        t = json.loads(kpis.read_text())["timings"]
-        print(f"closed loop of {args.run} ({json.loads(kpis.read_text())['mode']}): {t['wall_s']:.0f} s wall, "
-              f"solver {t['solve_s']:.0f} s ({100 * t['solve_s'] / t['wall_s']:.0f} %) over {t['n_solves']} solves")
+        run = json.loads(kpis.read_text())
+        t = run["timings"]
+        solver = (f", solver {t['solve_s']:.0f} s ({100 * t['solve_s'] / t['wall_s']:.0f} %) over "
+                  f"{t['n_solves']} solves" if "solve_s" in t else "")
+        print(f"closed loop of {args.run} ({run['mode']}): {t['wall_s']:.0f} s wall{solver}")
 
 
 if __name__ == "__main__":

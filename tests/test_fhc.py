@@ -49,7 +49,9 @@ CASES = [(seed, lam, curve) for seed in range(12) for lam, curve in [(0.0, True)
 @pytest.mark.parametrize("solver", ["ipopt", "piqp"])
 def test_matches_reference_lp(seed, lam, curve, solver):
     rng = np.random.default_rng(seed)
-    B, H, N = int(rng.integers(1, 8)), int(rng.integers(2, 25)), int(rng.integers(1, 6))
+    B, H, N = int(rng.integers(1, 8)), int(rng.integers(1, 25)), int(rng.integers(1, 6))
+    if seed == 0:  # the smallest problem: one battery, one hour
+        B, H = 1, 1
     inst = random_instance(rng, B, H, N)
     sol = FhcProblem(B, H, N, switching_weight=lam, solver=solver, power_curve=curve).solve(**inst)
     assert sol.status == "optimal"

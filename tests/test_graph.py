@@ -82,6 +82,7 @@ def test_graph_equals_inproc(tmp_path, forecast, small_model):
     with open(next((tmp_path / "graph" / "bag").glob("*.mcap")), "rb") as f:  # the file reads whole
         assert sum(1 for _ in make_reader(f).iter_messages()) == sum(counts.values())
     assert (tmp_path / "graph" / "report.png").stat().st_size > 10_000
+    assert (tmp_path / "graph" / "calibration.png").exists() == (forecast == "scenarios")
     saved = yaml.safe_load((tmp_path / "graph" / "config.yaml").read_text())["/**"]["ros__parameters"]
     assert saved["forecast"] == forecast and saved["hours"] == HOURS
 

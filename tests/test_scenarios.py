@@ -4,9 +4,12 @@ import pytest
 
 from ems_forecaster.factory import make_forecast_service
 from ems_forecaster.model import NetLoadForecaster
+from ems_forecaster import scenarios
+from ems_forecaster.features import LEVEL_FEATURE, WINDOW
+from ems_forecaster.online import OnlineForecaster
 from ems_forecaster.scenarios import (
     GaussianProportional, PerfectScenarios, ResidualLibrary, ResidualTrajectories, fit_residual_library,
-    make_generator, residual_library_path)
+    load_or_fit_library, make_generator, model_digest, residual_library_path)
 from ems_forecaster.service import ForecastService
 from ems_forecaster.training import train_from_phase
 from ems_sim.dataset import EXOGENOUS_COLUMNS, load_phase
@@ -66,6 +69,18 @@ def test_residual_trajectories_keep_hour_of_day_level_and_lead_correlation():
     assert len(np.unique(days[:, 0])) == 20  # distinct days while the library has enough
 
 
+def test_residual_trajectories_never_use_trajectories_overlapping_the_targets():
+    lib = _synthetic_library(days=30, leads=6)  # origins 200 .. 919
+    origin = 205 + 24 * 10  # the hour of day of rows 205 + 24 d: day d = 10 of the library
+    rows = lib.candidates(origin, 6)
+    assert np.all(lib.origins[rows] % 24 == origin % 24)
+    assert np.all(np.abs(lib.origins[rows] - origin) >= 6)
+    assert lib.candidates(origin, 30).size == rows.size - 2  # the days before and after drop out too
+    scen = ResidualTrajectories(lib, 200, seed=0).draw(origin, np.zeros((2, 6)), np.ones(2))
+    days = np.round((scen[:, 0, 0] % 1) * 1000)
+    assert 10 not in days and len(np.unique(days)) == 29  # never the origin's own day, all others used
+
+
 def test_residual_trajectories_reject_bad_input():
     gen = ResidualTrajectories(_synthetic_library(leads=6), 5)
     with pytest.raises(ValueError, match="level"):
@@ -80,6 +95,8 @@ def test_residual_trajectories_reject_bad_input():
         make_generator("residual_trajectories", 5)
     with pytest.raises(ValueError, match="residuals: non-finite"):
         ResidualLibrary(np.arange(2), np.full((2, 1, 3), np.nan))
+    with pytest.raises(ValueError, match="no trajectory for hour"):
+        ResidualTrajectories(ResidualLibrary(np.array([5]), np.zeros((1, 1, 3))), 2).draw(5, np.zeros((1, 3)), np.ones(1))
 
 
 def test_library_is_cross_fitted_one_building_out(tmp_path):
@@ -99,8 +116,27 @@ def test_library_is_cross_fitted_one_building_out(tmp_path):
     level = np.maximum([load[o - 168:o].mean() for o in lib.origins], 0.05)
     np.testing.assert_allclose(lib.residuals[:, k], (actual - forecast) / level[:, None], rtol=1e-9, atol=1e-9)
     path = tmp_path / "lib.npz"
+    lib.source = "abc"
     lib.save(path)
-    np.testing.assert_array_equal(ResidualLibrary.load(path).residuals, lib.residuals)
+    back = ResidualLibrary.load(path)
+    np.testing.assert_array_equal(back.residuals, lib.residuals)
+    assert back.source == "abc"
+
+
+def test_library_is_refitted_for_a_changed_model(tmp_path, monkeypatch):
+    model_file = tmp_path / "m.pkl"
+    model_file.write_bytes(b"model one")
+    fits = []
+    monkeypatch.setattr(scenarios, "fit_residual_library",
+                        lambda model, progress=True: fits.append(1) or _synthetic_library(leads=4))
+    model = NetLoadForecaster(4)
+    first = load_or_fit_library(model, model_file, progress=False)
+    assert len(fits) == 1 and first.source == model_digest(model_file)
+    load_or_fit_library(model, model_file, progress=False)
+    assert len(fits) == 1  # cached
+    model_file.write_bytes(b"model two")  # retrained
+    assert load_or_fit_library(model, model_file, progress=False).source == model_digest(model_file)
+    assert len(fits) == 2
 
 
 def test_service_issues_equiprobable_scenarios():
@@ -133,7 +169,9 @@ def test_factory_perfect_generator_and_residual_library_beside_the_model(tmp_pat
     model = train_from_phase("1", n_leads=4, seed=0, progress=False, **SMALL)
     model_file = tmp_path / "m.pkl"
     model.save(model_file)
-    _synthetic_library(leads=4).save(residual_library_path(model_file))  # found beside the model
+    beside = _synthetic_library(leads=4)
+    beside.source = model_digest(model_file)
+    beside.save(residual_library_path(model_file))  # found beside the model
     service = make_forecast_service({**params, "forecast": "scenarios", "generator": "residual_trajectories",
                                      "model_path": str(model_file)}, progress=False)
     for step in range(1, 4):
@@ -142,3 +180,12 @@ def test_factory_perfect_generator_and_residual_library_beside_the_model(tmp_pat
     assert fc.method == "lgbm+linear/residual_trajectories"
     errors = (fc.scenarios - fc.point) / service.level()[None, :, None]
     assert np.all(np.floor(errors / 100.0) == 3)  # origin 3: the library's hour-3 trajectories
+
+    # the level it scales by is the model's own normalising feature, also on a padded cold start
+    online = OnlineForecaster(model)
+    for step in range(30):
+        online.observe(step, data.non_shiftable_load_kwh[step], data.solar_generation_kwh[step], data.exogenous[step])
+    padded = online.history.padded(WINDOW)
+    feature = model._builder.build(padded.load, padded.solar, padded.exogenous, [WINDOW], [1])
+    expected = np.maximum(feature[0, 0, :, model._builder.names.index(LEVEL_FEATURE)], 0.05)
+    np.testing.assert_allclose(online.level(), expected, rtol=1e-12)

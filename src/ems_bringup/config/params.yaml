@@ -10,8 +10,8 @@
     v_o: 1                     # re-optimisation period [h], v_o <= v_f
     horizon: 24                # optimiser horizon H [h]
     forecast: "point"          # point | scenarios | perfect
-    generator: "gaussian_proportional"
-    n_scenarios: 75
+    generator: "gaussian_proportional"  # with forecast=scenarios: gaussian_proportional (the study's) | residual_trajectories | perfect
+    n_scenarios: 75            # N equiprobable scenarios (forecast=scenarios)
     switching_costs: true      # lambda = 0.5 when true, 0 when false
     solver: "piqp"             # CasADi solver plugin: piqp (default, fastest exact) or ipopt
     seed: 0

@@ -7,7 +7,7 @@ from __future__ import annotations
 import pathlib
 
 import yaml
-from ems_forecaster.factory import FORECAST_MODES as FORECASTS
+from ems_forecaster.factory import FORECAST_MODES
 from ems_forecaster.scenarios import GENERATORS
 
 # key -> type of its value (DESIGN.md section 6).
@@ -91,10 +91,12 @@ def validate(cfg: dict) -> None:
     for key in ("v_f", "v_o", "horizon", "hours", "n_scenarios"):
         if cfg[key] < 1:
             raise ConfigError(f"{key}: must be >= 1, got {cfg[key]}")
+    if cfg["seed"] < 0:
+        raise ConfigError(f"seed: must be >= 0, got {cfg['seed']}")
     if cfg["v_o"] > cfg["v_f"]:
         raise ConfigError(f"v_o: {cfg['v_o']} must be <= v_f ({cfg['v_f']})")
-    if cfg["forecast"] not in FORECASTS:
-        raise ConfigError(f"forecast: {cfg['forecast']!r} is not one of {', '.join(FORECASTS)}")
+    if cfg["forecast"] not in FORECAST_MODES:
+        raise ConfigError(f"forecast: {cfg['forecast']!r} is not one of {', '.join(FORECAST_MODES)}")
     if cfg["generator"] not in GENERATORS:
         raise ConfigError(f"generator: {cfg['generator']!r} is not one of {', '.join(GENERATORS)}")
     if cfg["solver"] not in SOLVERS:

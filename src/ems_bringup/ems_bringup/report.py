@@ -18,7 +18,8 @@ def is_fan_origin(origin: int, start: int) -> bool:
 def plot_figures(out, ts, result, forecasts: dict | None = None) -> None:
     """Every figure of a run folder."""
     plot_report(out / "report.png", ts, result, forecasts)
-    plot_calibration(out / "calibration.png", result)
+    if not plot_calibration(out / "calibration.png", result):
+        (out / "calibration.png").unlink(missing_ok=True)  # a point run: no calibration to show
 
 
 def plot_report(path, ts, result, forecasts: dict | None = None, week_start: int | None = None) -> None:

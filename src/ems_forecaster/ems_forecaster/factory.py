@@ -95,4 +95,4 @@ def make_forecast_service(params: dict, progress: bool = True) -> ForecastServic
         library = load_or_fit_library(model, path, progress)
     generator = make_generator(generator_name, n_scenarios, seed, library)
     return ForecastService(forecaster, v_f, horizon, first_step, f"lgbm+linear/{generator_name}",
-                           generator, forecaster.level)
+                           generator, forecaster.level if library is not None else None)

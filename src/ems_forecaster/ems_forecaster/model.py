@@ -31,6 +31,15 @@ AR_RIDGE_KWH2 = 100.0
 """Ridge (kWh^2) of each building-lead regression of :class:`RecentResidualTerm`."""
 
 
+def load_level(load: np.ndarray, origins) -> np.ndarray:
+    """Each building's normalising level at each origin [O, B]: its mean load over the WINDOW hours
+    before the origin (the ``load_mean_168h`` feature), floored at MIN_LEVEL_KWH."""
+    load = np.asarray(load, dtype=float)
+    origins = np.asarray(origins, dtype=np.int64)
+    csum = np.vstack([np.zeros((1, load.shape[1])), np.cumsum(load, axis=0)])
+    return np.maximum((csum[origins] - csum[origins - WINDOW]) / WINDOW, MIN_LEVEL_KWH)
+
+
 class HistoryArrays(Protocol):
     """What :meth:`NetLoadForecaster.predict` reads: the newest rows, oldest first."""
 

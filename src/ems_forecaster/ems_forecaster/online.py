@@ -5,7 +5,7 @@ import numpy as np
 
 from .features import WINDOW
 from .history import History
-from .model import MIN_LEVEL_KWH, NetLoadForecaster, RecentResidualTerm, ResidualCorrector
+from .model import NetLoadForecaster, RecentResidualTerm, ResidualCorrector, load_level
 
 
 class OnlineForecaster:
@@ -69,7 +69,7 @@ class OnlineForecaster:
         """Each building's mean load of the past week [B] (the model's normalising level)."""
         if self.history is None:
             raise ValueError("level: no observation yet")
-        return np.maximum(self.history.padded(WINDOW).load[-WINDOW:].mean(axis=0), MIN_LEVEL_KWH)
+        return load_level(self.history.padded(WINDOW).load[-WINDOW:], [WINDOW])[0]
 
     def forecast(self, origin: int, n_leads: int) -> np.ndarray:
         """Net load [B, n_leads] for hours origin .. origin+n_leads-1."""

@@ -5,10 +5,11 @@ on the seed and the origin, never on how many forecasts came before (graph == in
 
 - ``gaussian_proportional`` (the study's): y_hat + N(0, sigma_h |y_hat_h|), independent across
   leads and buildings, sigma = 1.05 [0.35, 0.38, 0.40, 0.40, ...].
-- ``residual_trajectories`` (ours): whole 24-lead error trajectories of the forecaster on the
+- ``residual_trajectories`` (ours): whole error trajectories (all leads) of the forecaster on the
   in-sample buildings, each measured with a model that never saw that building (cross-fitting by
   building, :func:`fit_residual_library`), in units of the building's mean load of the past week.
-  A scenario draws one in-sample day with the origin's hour of day and, for each building, one
+  A scenario draws one in-sample day with the origin's hour of day (never one whose targets
+  overlap the forecast's: all phases share one weather year) and, for each building, one
   in-sample building's trajectory of that day, scaled by the building's own level: errors keep
   their correlation across leads (an error in the morning persists), their daily shape (solar
   hours) and, across buildings, the weather they shared that day.
@@ -17,12 +18,14 @@ on the seed and the origin, never on how many forecasts came before (graph == in
 """
 from __future__ import annotations
 
+import hashlib
 import pathlib
 
 import numpy as np
 from tqdm.auto import tqdm
 
 from .features import WINDOW
+from .model import load_level
 
 GENERATORS = ("gaussian_proportional", "residual_trajectories", "perfect")
 STUDY_SIGMA = 1.05 * np.array([0.35, 0.38, 0.40])  # lead 1, 2, then 0.40 for lead >= 3 (x 1.05)
@@ -48,8 +51,8 @@ class GaussianProportional:
 class PerfectScenarios:
     name = "perfect"
 
-    def __init__(self, n_scenarios: int, seed: int = 0):
-        self.n_scenarios, self.seed = _check_n(n_scenarios), int(seed)
+    def __init__(self, n_scenarios: int):
+        self.n_scenarios = _check_n(n_scenarios)
 
     def draw(self, origin: int, point: np.ndarray, level: np.ndarray | None = None) -> np.ndarray:
         return np.repeat(_check_point(point)[np.newaxis], self.n_scenarios, axis=0)
@@ -57,32 +60,38 @@ class PerfectScenarios:
 
 class ResidualLibrary:
     """Normalised error trajectories residuals[o, k, lead] = (actual - forecast) / level of in-sample
-    building k at origin origins[o] (data row = hour of the year, shared by every phase)."""
+    building k at origin origins[o] (data row = hour of the year, shared by every phase).
+    ``source`` identifies the model file it was fitted for (:func:`model_digest`)."""
 
-    def __init__(self, origins: np.ndarray, residuals: np.ndarray):
+    def __init__(self, origins: np.ndarray, residuals: np.ndarray, source: str = ""):
         origins, residuals = np.asarray(origins, np.int64), np.asarray(residuals, float)
         if residuals.ndim != 3 or residuals.shape[0] != origins.shape[0]:
             raise ValueError(f"residuals: expected [origins, buildings, leads], got {residuals.shape}")
         if not np.all(np.isfinite(residuals)):
             raise ValueError("residuals: non-finite values")
-        self.origins, self.residuals = origins, residuals
+        self.origins, self.residuals, self.source = origins, residuals, str(source)
         self._by_hour = [np.flatnonzero(origins % 24 == h) for h in range(24)]
 
     @property
     def n_leads(self) -> int:
         return self.residuals.shape[2]
 
-    def candidates(self, origin: int) -> np.ndarray:
-        """Library rows whose origin has the same hour of day as ``origin``."""
-        return self._by_hour[int(origin) % 24]
+    def candidates(self, origin: int, n_leads: int) -> np.ndarray:
+        """Library rows whose origin has the hour of day of ``origin`` and whose ``n_leads`` targets
+        do not overlap hours origin .. origin + n_leads - 1."""
+        rows = self._by_hour[int(origin) % 24]
+        rows = rows[np.abs(self.origins[rows] - int(origin)) >= n_leads]
+        if rows.size == 0:
+            raise ValueError(f"origin: the residual library has no trajectory for hour {int(origin) % 24}")
+        return rows
 
     def save(self, path) -> None:
-        np.savez_compressed(path, origins=self.origins, residuals=self.residuals)
+        np.savez_compressed(path, origins=self.origins, residuals=self.residuals, source=self.source)
 
     @classmethod
     def load(cls, path) -> "ResidualLibrary":
         with np.load(path) as f:
-            return cls(f["origins"], f["residuals"])
+            return cls(f["origins"], f["residuals"], str(f["source"]) if "source" in f else "")
 
 
 class ResidualTrajectories:
@@ -99,7 +108,7 @@ class ResidualTrajectories:
         if n_leads > self.library.n_leads:
             raise ValueError(f"n_leads: {n_leads} beyond the library's {self.library.n_leads} leads")
         rng = np.random.default_rng([self.seed, int(origin)])
-        rows = self.library.candidates(origin)
+        rows = self.library.candidates(origin, n_leads)
         days = rng.choice(rows, self.n_scenarios, replace=self.n_scenarios > rows.size)
         donors = rng.integers(0, self.library.residuals.shape[1], (self.n_scenarios, n_buildings))
         errors = self.library.residuals[days[:, None], donors, :n_leads]  # [N, B, L]
@@ -110,7 +119,7 @@ def make_generator(name: str, n_scenarios: int, seed: int = 0, library: Residual
     if name == "gaussian_proportional":
         return GaussianProportional(n_scenarios, seed)
     if name == "perfect":
-        return PerfectScenarios(n_scenarios, seed)
+        return PerfectScenarios(n_scenarios)
     if name == "residual_trajectories":
         if library is None:
             raise ValueError("generator: residual_trajectories needs a residual library")
@@ -134,7 +143,7 @@ def fit_residual_library(model, phase: str = "1", progress: bool = True) -> Resi
     leads = model.n_leads
     origins = np.arange(WINDOW, n_rows - leads + 1)
     out = np.empty((origins.size, n_buildings, leads))
-    level = _week_mean(load, origins)  # [O, B]
+    level = load_level(load, origins)  # [O, B]
     for k in tqdm(range(n_buildings), desc="residual library (building out)", disable=not progress):
         others = [b for b in range(n_buildings) if b != k]
         fold = model.unfitted_copy().fit(load[:, others], solar[:, others], exog, EXOGENOUS_COLUMNS,
@@ -150,24 +159,23 @@ def residual_library_path(model_path) -> pathlib.Path:
     return path.with_name(path.stem + ".residuals.npz")
 
 
+def model_digest(model_path) -> str:
+    return hashlib.sha256(pathlib.Path(model_path).read_bytes()).hexdigest()[:16]
+
+
 def load_or_fit_library(model, model_path, progress: bool = True) -> ResidualLibrary:
-    """The library beside the model file, fitted and saved first if missing."""
+    """The library beside the model file, fitted and saved first if missing or fitted for
+    another model file (a retrained model gets a new library)."""
     path = residual_library_path(model_path)
+    digest = model_digest(model_path)
     if path.exists():
         library = ResidualLibrary.load(path)
-        if library.n_leads >= model.n_leads:
+        if library.source == digest and library.n_leads >= model.n_leads:
             return library
     library = fit_residual_library(model, progress=progress)
+    library.source = digest
     library.save(path)
     return library
-
-
-def _week_mean(load: np.ndarray, origins: np.ndarray) -> np.ndarray:
-    """Mean load of the WINDOW hours before each origin [O, B], floored like the model's level."""
-    from .model import MIN_LEVEL_KWH
-
-    csum = np.vstack([np.zeros((1, load.shape[1])), np.cumsum(load, axis=0)])
-    return np.maximum((csum[origins] - csum[origins - WINDOW]) / WINDOW, MIN_LEVEL_KWH)
 
 
 def _check_n(n: int) -> int:

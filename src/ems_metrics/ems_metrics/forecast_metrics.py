@@ -89,8 +89,9 @@ def interval_coverage(actual, scenarios, lower, upper):
 
     actual [..., H], scenarios [..., N, H]; e.g. lower, upper = 0.1, 0.9 for the 10-90 % interval.
     Quantiles at plotting positions p (N + 1) ("weibull"): then an outcome drawn like the
-    scenarios falls inside with probability upper - lower, where the usual p (N - 1) + 1 would
-    give 0.78, not 0.80, for the 10-90 % interval of 75 scenarios.
+    scenarios falls inside with probability upper - lower (exactly when the positions are whole
+    numbers, to within 1 / (N + 1) otherwise), where the usual p (N - 1) + 1 gives 0.78, not 0.80,
+    for the 10-90 % interval of 75 scenarios.
     """
     actual, scenarios = _scenario_pair(actual, scenarios)
     lo, hi = np.quantile(scenarios, [lower, upper], axis=-2, method="weibull")

@@ -146,7 +146,7 @@ class FhcProblem:
         f = self.epsilon * (ca.sumsqr(c) + ca.sumsqr(d)) + ca.sum1(u_p) + ca.sum1(u_e)
         if ramp:
             u_r = parts[6]
-            step = X - ca.vertcat(0, X[:-1])
+            step = X - ca.vertcat(0, X[:H - 1]) if H > 1 else X  # X[:-1] of a 1-vector is not empty
             g_le += [pieces(step, "ramp", N + 1) - epigraph(u_r, N + 1)]
             f += ca.sum1(u_r)
         g = ca.vertcat(*g_eq, *g_le)
