@@ -70,6 +70,21 @@ def _report(args) -> int:
     return 0
 
 
+def _sweep(args) -> int:
+    from .config import split_setting
+    from .sweep import parse_grid, run_sweep
+
+    sets = dict(split_setting(item) for item in args.set)
+    try:
+        table = run_sweep(args.config, sets, parse_grid(args.grid), args.out, args.scheduler, args.workers,
+                          progress=not args.quiet)
+    except RuntimeError as exc:
+        print(f"ems sweep: {exc}", file=sys.stderr)
+        return 1
+    print(json.dumps({"cells": len(table), "out": args.out}))
+    return 0
+
+
 def _train(args) -> int:
     from ems_forecaster.factory import default_model_path
     from ems_forecaster.training import evaluate, train_from_phase
@@ -92,6 +107,15 @@ def main(argv=None) -> int:
     run.add_argument("--out", required=True)
     run.add_argument("--quiet", action="store_true", help="no progress bars")
     run.set_defaults(func=_run)
+    sweep = sub.add_parser("sweep", help="run the cross product of --grid values (in-process cells on Dask)")
+    sweep.add_argument("--config", help="params YAML (default: ems_bringup's config/params.yaml)")
+    sweep.add_argument("--grid", action="append", default=[], metavar="KEY=V1,V2|A..B", help="a grid key")
+    sweep.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
+    sweep.add_argument("--scheduler", help="address of a running Dask scheduler (default: a local cluster)")
+    sweep.add_argument("--workers", type=int, help="local cluster workers (default: one per core)")
+    sweep.add_argument("--out", required=True)
+    sweep.add_argument("--quiet", action="store_true", help="no progress bar")
+    sweep.set_defaults(func=_sweep)
     report = sub.add_parser("report", help="redraw report.png of a run folder")
     report.add_argument("dir")
     report.set_defaults(func=_report)

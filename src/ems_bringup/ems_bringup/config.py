@@ -65,7 +65,7 @@ def load_config(path: str | pathlib.Path | None = None, overrides: list[str] | d
         raw = dict(doc["/**"]["ros__parameters"])
     except (TypeError, KeyError):
         raise ConfigError(f"config: {path} needs a '/**: ros__parameters:' mapping") from None
-    items = overrides.items() if isinstance(overrides, dict) else [_split(o) for o in overrides or []]
+    items = overrides.items() if isinstance(overrides, dict) else [split_setting(o) for o in overrides or []]
     raw.update(items)
     unknown = sorted(set(raw) - set(KEYS))
     if unknown:
@@ -78,7 +78,7 @@ def load_config(path: str | pathlib.Path | None = None, overrides: list[str] | d
     return cfg
 
 
-def _split(item: str) -> tuple[str, str]:
+def split_setting(item: str) -> tuple[str, str]:
     key, sep, value = item.partition("=")
     if not sep or not key.strip():
         raise ConfigError(f"--set: expected key=value, got {item!r}")

@@ -1,0 +1,211 @@
+"""``ems sweep``: the cross product of config grids, each cell one in-process closed loop, as Dask tasks.
+
+A cell is a config (the base config, ``--set`` overrides, then one value of every grid key); cells
+with v_o > v_f are skipped. Besides the config keys, the grid key ``v`` sets v_f = v_o = v (the
+study's diagonal). The in-process loop gives the plans the node graph gives, so a cell's
+numbers are a graph run's. Each finished cell is stored at once as cells/<id>.json (written to a
+temporary file, then renamed), so a killed sweep, run again with the same grids, recomputes only the
+cells it lacks; results.csv and tables.md are rebuilt from every stored cell at the end.
+
+The forecaster models the cells need (one per horizon + v_f - 1 leads and seed) are trained first,
+once each, as their own tasks, so no two workers train the same model at the same time.
+"""
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import pathlib
+import re
+import time
+
+import pandas as pd
+from tqdm import tqdm
+
+from .config import KEYS, ConfigError, load_config
+from .outputs import FORECAST_METRICS, KPI_KEYS, forecast_summary, kpis_from_timeseries
+
+# Results of a cell beside its grid values (the study's tables are of the score).
+ROW_METRICS = KPI_KEYS + FORECAST_METRICS
+
+
+def parse_grid(items: list[str]) -> dict[str, list[str]]:
+    """``KEY=V1,V2,...`` or ``KEY=A..B`` (integers A to B) for each item; keys are config keys."""
+    grids = {}
+    for item in items:
+        key, sep, values = item.partition("=")
+        key = key.strip()
+        if not sep or not values.strip():
+            raise ConfigError(f"--grid: expected KEY=V1,V2,... or KEY=A..B, got {item!r}")
+        if key not in KEYS and key != "v":
+            raise ConfigError(f"{key}: unknown key in --grid (known: v, {', '.join(KEYS)})")
+        span = re.fullmatch(r"\s*(-?\d+)\s*\.\.\s*(-?\d+)\s*", values)
+        if span:
+            lo, hi = int(span.group(1)), int(span.group(2))
+            if hi < lo:
+                raise ConfigError(f"{key}: empty range {values!r}")
+            grids[key] = [str(v) for v in range(lo, hi + 1)]
+        else:
+            grids[key] = [v.strip() for v in values.split(",") if v.strip()]
+    return grids
+
+
+def sweep_cells(config_path, sets: dict, grids: dict[str, list[str]]) -> list[tuple[str, dict, dict]]:
+    """(cell id, grid values, full config) of every cell, v_o > v_f skipped; configs validated."""
+    base = load_config(config_path, {k: v for k, v in sets.items() if k not in ("v_f", "v_o")})
+    cells = []
+    for values in itertools.product(*grids.values()):
+        point = dict(zip(grids, values))
+        merged = {**sets, **point}
+        if "v" in merged:
+            merged["v_f"] = merged["v_o"] = merged.pop("v")
+        try:
+            v_f, v_o = int(merged.get("v_f", base["v_f"])), int(merged.get("v_o", base["v_o"]))
+        except ValueError:
+            raise ConfigError(f"v_f, v_o: expected integers, got {merged.get('v_f')!r}, {merged.get('v_o')!r}") from None
+        if v_o > v_f:
+            continue
+        cfg = load_config(config_path, merged)
+        cells.append((cell_id(point), point, cfg))
+    return cells
+
+
+def cell_id(point: dict) -> str:
+    """A stable file name from the grid values, e.g. ``forecast=point,v_f=3,v_o=2``."""
+    text = ",".join(f"{k}={point[k]}" for k in sorted(point)) or "base"
+    return re.sub(r"[^A-Za-z0-9_.,=+-]", "_", text)
+
+
+def run_cell(cfg: dict) -> dict:
+    """One closed loop in this process; the row of results.csv (KPIs and forecast metrics)."""
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from .inproc import run_inproc
+
+    res = run_inproc(cfg, progress=False)
+    kpis = kpis_from_timeseries(res["timeseries"])
+    forecast = forecast_summary(res["metrics"])
+    fallbacks = res["timeseries"].groupby("step")["plan_status"].first().str.startswith("fallback").sum()
+    row = {k: kpis[k] for k in KPI_KEYS}
+    for group, prefix in (("effective", ""), ("issued", "issued_")):
+        row.update({prefix + m: forecast[group].get(m) for m in FORECAST_METRICS})
+    row.update(fallback_hours=int(fallbacks), wall_s=res["timings"]["wall_s"], solve_s=res["timings"]["solve_s"])
+    return row
+
+
+def prepare_model(cfg: dict) -> str:
+    from ems_forecaster.factory import prepare
+
+    return prepare(cfg, progress=False)
+
+
+def run_sweep(config_path, sets: dict, grids: dict[str, list[str]], out, scheduler: str | None = None,
+              workers: int | None = None, progress: bool = True) -> pd.DataFrame:
+    out = pathlib.Path(out)
+    store = out / "cells"
+    store.mkdir(parents=True, exist_ok=True)
+    cells = sweep_cells(config_path, sets, grids)
+    (out / "sweep.json").write_text(json.dumps({"sets": sets, "grids": grids, "cells": len(cells)}, indent=2))
+    pending = [c for c in cells if not (store / f"{c[0]}.json").exists()]
+    if progress:
+        print(f"ems sweep: {len(cells)} cells, {len(cells) - len(pending)} already stored, {len(pending)} to run")
+    failed = []
+    if pending:
+        from dask.distributed import Client, LocalCluster, as_completed
+
+        cluster = None
+        if scheduler:
+            client = Client(scheduler)
+        else:
+            n = workers or max(1, (os.cpu_count() or 1))
+            cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                                   env={"OMP_NUM_THREADS": "1"})
+            client = Client(cluster)
+        try:
+            models = {}
+            for _, _, cfg in pending:  # one training per distinct model, before any cell needs it
+                models.setdefault(_model_key(cfg), cfg)
+            paths = client.gather(client.map(prepare_model, list(models.values()), pure=False))
+            by_key = dict(zip(models, paths))
+            futures = {}
+            for cid, point, cfg in pending:
+                cfg = {**cfg, "model_path": by_key[_model_key(cfg)]}
+                futures[client.submit(run_cell, cfg, pure=False, key=f"cell-{cid}-{time.time_ns()}")] = (cid, point, cfg)
+            bar = tqdm(total=len(futures), desc="ems sweep", unit="cell", disable=not progress)
+            for future in as_completed(futures):
+                cid, point, cfg = futures[future]
+                try:
+                    row = future.result()
+                except Exception as exc:  # a failed cell is reported and left unstored: a rerun retries it
+                    failed.append(cid)
+                    (store / f"{cid}.error.txt").write_text(f"{type(exc).__name__}: {exc}\n")
+                else:
+                    _store(store / f"{cid}.json", {"id": cid, "grid": point, "result": row, "config": cfg})
+                    (store / f"{cid}.error.txt").unlink(missing_ok=True)
+                bar.update()
+            bar.close()
+        finally:
+            client.close()
+            if cluster is not None:
+                cluster.close()
+    table = collect(store, [c[0] for c in cells], list(grids))
+    write_tables(table, list(grids), out)
+    if failed:
+        raise RuntimeError(f"{len(failed)} cell(s) failed (see {store}/*.error.txt): {', '.join(failed)}")
+    return table
+
+
+def _model_key(cfg: dict) -> tuple:
+    """What decides the model (and residual library) a cell's forecaster needs."""
+    return (cfg["horizon"] + cfg["v_f"] - 1, cfg["seed"], cfg["model_path"], cfg["forecast"], cfg["generator"])
+
+
+def _store(path: pathlib.Path, doc: dict) -> None:
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(doc, indent=2, default=float))
+    tmp.replace(path)
+
+
+def collect(store: pathlib.Path, ids: list[str], grid_keys: list[str]) -> pd.DataFrame:
+    rows = []
+    for cid in ids:
+        path = store / f"{cid}.json"
+        if path.exists():
+            doc = json.loads(path.read_text())
+            config = {**doc["config"], "v": doc["config"]["v_f"]}
+            rows.append({**{k: config[k] for k in grid_keys}, **doc["result"]})
+    return pd.DataFrame(rows)
+
+
+def write_tables(table: pd.DataFrame, grid_keys: list[str], out: pathlib.Path) -> None:
+    """results.csv, and tables.md of the score: a diagonal sweep (grid key ``v``) as one row per
+    setting with v across, like the study's diagonal table; otherwise v_F rows x v_O columns, one
+    panel per setting of the other grid keys."""
+    table.to_csv(out / "results.csv", index=False, float_format="%.10g")
+    lines = ["# Sweep results", "", "Score (with the run's switching-cost setting; lower is better, 1 = no battery).", ""]
+    panel_keys = [k for k in grid_keys if k not in ("v_f", "v_o", "v")]
+    if "v" in grid_keys and len(table):
+        label = (table[panel_keys].apply(lambda r: ", ".join(f"{k}={r[k]}" for k in panel_keys), axis=1)
+                 if panel_keys else pd.Series("score", table.index))
+        grid = table.assign(setting=label).pivot_table(index="setting", columns="v", values="score", aggfunc="first")
+        lines += _markdown_grid(grid, "setting \\ v" if panel_keys else "v")
+    elif len(table):
+        groups = table.groupby(panel_keys, sort=True) if panel_keys else [((), table)]
+        for values, panel in groups:
+            values = values if isinstance(values, tuple) else (values,)
+            lines += [f"## {', '.join(f'{k}={v}' for k, v in zip(panel_keys, values)) or 'all cells'}", ""]
+            if {"v_f", "v_o"} <= set(grid_keys):
+                grid = panel.pivot_table(index="v_f", columns="v_o", values="score", aggfunc="first")
+                lines += _markdown_grid(grid, "v_F \\ v_O")
+            else:
+                lines += _markdown_grid(panel.set_index(panel_keys or panel.index)[["score", "score_no_switching", "mae"]], "")
+            lines.append("")
+    (out / "tables.md").write_text("\n".join(lines))
+
+
+def _markdown_grid(grid: pd.DataFrame, corner: str) -> list[str]:
+    lines = [f"| {corner} | " + " | ".join(str(c) for c in grid.columns) + " |",
+             "|---" * (len(grid.columns) + 1) + "|"]
+    for index, row in grid.iterrows():
+        name = ", ".join(map(str, index)) if isinstance(index, tuple) else str(index)
+        lines.append(f"| {name} | " + " | ".join("" if pd.isna(x) else f"{x:.4f}" for x in row) + " |")
+    return lines

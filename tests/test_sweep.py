@@ -1,0 +1,74 @@
+"""ems sweep: grids, skipped cells, Dask execution, stored cells and resuming, the study-shaped tables."""
+import json
+import os
+
+import pandas as pd
+import pytest
+
+from ems_bringup.config import ConfigError, load_config
+from ems_bringup.inproc import run_inproc
+from ems_bringup.outputs import kpis_from_timeseries
+from ems_bringup.sweep import cell_id, parse_grid, run_sweep, sweep_cells
+
+SHORT = {"forecast": "perfect", "hours": "48", "start_step": "3000"}
+
+
+def test_parse_grid_lists_and_ranges():
+    assert parse_grid(["v_f=1..3", "switching_costs=true, false"]) == {
+        "v_f": ["1", "2", "3"], "switching_costs": ["true", "false"]}
+    for bad, needle in [("colour=red", "colour: unknown key"), ("v_f", "--grid: expected"),
+                        ("v_f=3..1", "v_f: empty range")]:
+        with pytest.raises(ConfigError, match=needle):
+            parse_grid([bad])
+
+
+def test_cells_skip_v_o_above_v_f_and_are_validated():
+    cells = sweep_cells(None, SHORT, parse_grid(["v_f=1..3", "v_o=1..3"]))
+    assert [c[1] for c in cells] == [{"v_f": "1", "v_o": "1"}, {"v_f": "2", "v_o": "1"}, {"v_f": "2", "v_o": "2"},
+                                     {"v_f": "3", "v_o": "1"}, {"v_f": "3", "v_o": "2"}, {"v_f": "3", "v_o": "3"}]
+    assert cells[4][0] == "v_f=3,v_o=2" and cells[4][2]["v_o"] == 2 and cells[4][2]["hours"] == 48
+    assert cell_id({"v_o": 1, "generator": "a/b"}) == "generator=a_b,v_o=1"
+    diagonal = sweep_cells(None, SHORT, parse_grid(["v=1..3"]))
+    assert [(c[0], c[2]["v_f"], c[2]["v_o"]) for c in diagonal] == [("v=1", 1, 1), ("v=2", 2, 2), ("v=3", 3, 3)]
+    with pytest.raises(ConfigError, match="buildings|Building_99"):
+        sweep_cells(None, SHORT, parse_grid(["buildings=11,99"]))
+    with pytest.raises(ConfigError, match="v_f"):
+        sweep_cells(None, SHORT, parse_grid(["v_f=a"]))
+
+
+@pytest.mark.slow
+def test_sweep_runs_on_dask_stores_cells_and_resumes(tmp_path, capsys):
+    grids = parse_grid(["v_f=1..2", "v_o=1..2", "switching_costs=true,false"])
+    table = run_sweep(None, SHORT, grids, tmp_path, workers=2, progress=False)
+    assert len(table) == 6  # (1,1), (2,1), (2,2) x 2 switching settings
+    cells = sorted(p.name for p in (tmp_path / "cells").glob("*.json"))
+    assert len(cells) == 6 and not list((tmp_path / "cells").glob("*.tmp"))
+
+    # a cell is the in-process closed loop of its config, number for number
+    doc = json.loads((tmp_path / "cells" / "switching_costs=true,v_f=2,v_o=2.json").read_text())
+    cfg = load_config(None, {**SHORT, "v_f": 2, "v_o": 2, "switching_costs": True})
+    assert doc["result"]["score"] == kpis_from_timeseries(run_inproc(cfg, progress=False)["timeseries"])["score"]
+
+    # killed mid-way: one cell lost; the rerun, on an existing scheduler, computes only that one
+    lost = tmp_path / "cells" / "switching_costs=false,v_f=2,v_o=1.json"
+    lost.unlink()
+    kept = {p: p.stat().st_mtime_ns for p in (tmp_path / "cells").glob("*.json")}
+    from dask.distributed import LocalCluster
+
+    with LocalCluster(n_workers=1, threads_per_worker=1, dashboard_address=None) as cluster:
+        again = run_sweep(None, SHORT, grids, tmp_path, scheduler=cluster.scheduler_address, progress=True)
+    assert "6 cells, 5 already stored, 1 to run" in capsys.readouterr().out
+    assert lost.exists() and all(p.stat().st_mtime_ns == t for p, t in kept.items())
+    for col in ("score", "cost", "mae"):
+        a = again.set_index(["switching_costs", "v_f", "v_o"])[col].sort_index()
+        b = table.set_index(["switching_costs", "v_f", "v_o"])[col].sort_index()
+        pd.testing.assert_series_equal(a, b)
+
+    csv = pd.read_csv(tmp_path / "results.csv")
+    assert len(csv) == 6 and {"score", "score_no_switching", "mae", "mac_v", "issued_mae"} <= set(csv.columns)
+    md = (tmp_path / "tables.md").read_text()
+    assert "## switching_costs=False" in md and "## switching_costs=True" in md
+    assert "| v_F \\ v_O | 1 | 2 |" in md
+    row = next(line for line in md.splitlines() if line.startswith("| 1 |"))
+    assert row.rstrip().endswith("|  |")  # v_o = 2 > v_f = 1: no cell
+    assert os.path.exists(tmp_path / "sweep.json")
