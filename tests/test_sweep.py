@@ -2,6 +2,7 @@
 import json
 import os
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -72,3 +73,17 @@ def test_sweep_runs_on_dask_stores_cells_and_resumes(tmp_path, capsys):
     row = next(line for line in md.splitlines() if line.startswith("| 1 |"))
     assert row.rstrip().endswith("|  |")  # v_o = 2 > v_f = 1: no cell
     assert os.path.exists(tmp_path / "sweep.json")
+    assert "## Correlation of forecast metrics with the score" in md
+    corr = next(line for line in md.splitlines() if line.startswith("| with switching costs |"))
+    assert corr.count("|") == 8  # one column per metric (perfect forecasts: MAE constant, left blank)
+
+
+def test_correlation_table_hand_case():
+    from ems_bringup.sweep import correlation_lines
+
+    table = pd.DataFrame({"score": [1.0, 2.0, 3.0, 4.0], "mae": [2.0, 4.0, 6.0, 8.0], "mac_v": [4.0, 3.0, 2.0, 1.0],
+                          "mac_h": [1.0, 0.0, 0.0, 1.0], "es": [5.0] * 4, "sdc_v": [None] * 4, "sdc_h": [1.0, 2.0, 3.0, 5.0]})
+    row = correlation_lines(table, ["v"])[-2]
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    expected_h = float(np.corrcoef([1, 2, 3, 5], [1, 2, 3, 4])[0, 1])
+    assert cells == ["all cells", "1.00", "-1.00", "0.00", "", "", f"{expected_h:.2f}"]

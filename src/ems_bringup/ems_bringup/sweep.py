@@ -124,8 +124,11 @@ def run_sweep(config_path, sets: dict, grids: dict[str, list[str]], out, schedul
             models = {}
             for _, _, cfg in pending:  # one training per distinct model, before any cell needs it
                 models.setdefault(_model_key(cfg), cfg)
-            paths = client.gather(client.map(prepare_model, list(models.values()), pure=False))
-            by_key = dict(zip(models, paths))
+            model_futures = client.map(prepare_model, list(models.values()), pure=False)
+            for _ in tqdm(as_completed(model_futures), total=len(model_futures), desc="ems sweep: models",
+                          unit="model", disable=not progress):
+                pass
+            by_key = dict(zip(models, client.gather(model_futures)))
             futures = {}
             for cid, point, cfg in pending:
                 cfg = {**cfg, "model_path": by_key[_model_key(cfg)]}
@@ -199,7 +202,30 @@ def write_tables(table: pd.DataFrame, grid_keys: list[str], out: pathlib.Path) -
             else:
                 lines += _markdown_grid(panel.set_index(panel_keys or panel.index)[["score", "score_no_switching", "mae"]], "")
             lines.append("")
+    lines += correlation_lines(table, grid_keys)
     (out / "tables.md").write_text("\n".join(lines))
+
+
+CORRELATED = ("mae", "mac_v", "mac_h", "es", "sdc_v", "sdc_h")
+
+
+def correlation_lines(table: pd.DataFrame, grid_keys: list[str]) -> list[str]:
+    """The study's table: Pearson correlation of each forecast metric with the score across cells,
+    per switching-cost setting (metrics a sweep did not vary, or did not compute, are left blank)."""
+    if len(table) < 3:
+        return []
+    lines = ["## Correlation of forecast metrics with the score", "",
+             "| | " + " | ".join(m.upper() for m in CORRELATED) + " |", "|---" * (len(CORRELATED) + 1) + "|"]
+    groups = table.groupby("switching_costs") if "switching_costs" in grid_keys else [(None, table)]
+    for setting, group in groups:
+        name = {None: "all cells", True: "with switching costs", False: "without switching costs"}[setting]
+        cells = []
+        for m in CORRELATED:
+            x = pd.to_numeric(group.get(m), errors="coerce") if m in group else None
+            ok = x is not None and x.notna().sum() >= 3 and x.std() > 0 and group["score"].std() > 0
+            cells.append(f"{x.corr(group['score']):.2f}" if ok else "")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return lines + [""]
 
 
 def _markdown_grid(grid: pd.DataFrame, corner: str) -> list[str]:
