@@ -73,6 +73,7 @@ def test_sweep_runs_on_dask_stores_cells_and_resumes(tmp_path, capsys):
     row = next(line for line in md.splitlines() if line.startswith("| 1 |"))
     assert row.rstrip().endswith("|  |")  # v_o = 2 > v_f = 1: no cell
     assert os.path.exists(tmp_path / "sweep.json")
+    assert (tmp_path / "scores.png").stat().st_size > 10_000  # the v_F x v_O heatmaps
     assert "## Correlation of forecast metrics with the score" in md
     corr = next(line for line in md.splitlines() if line.startswith("| with switching costs |"))
     assert corr.count("|") == 8  # one column per metric (perfect forecasts: MAE constant, left blank)

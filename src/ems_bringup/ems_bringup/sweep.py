@@ -152,6 +152,7 @@ def run_sweep(config_path, sets: dict, grids: dict[str, list[str]], out, schedul
                 cluster.close()
     table = collect(store, [c[0] for c in cells], list(grids))
     write_tables(table, list(grids), out)
+    plot_sweep(table, list(grids), out / "scores.png")
     if failed:
         raise RuntimeError(f"{len(failed)} cell(s) failed (see {store}/*.error.txt): {', '.join(failed)}")
     return table
@@ -235,3 +236,47 @@ def _markdown_grid(grid: pd.DataFrame, corner: str) -> list[str]:
         name = ", ".join(map(str, index)) if isinstance(index, tuple) else str(index)
         lines.append(f"| {name} | " + " | ".join("" if pd.isna(x) else f"{x:.4f}" for x in row) + " |")
     return lines
+
+
+def plot_sweep(table: pd.DataFrame, grid_keys: list[str], path: pathlib.Path) -> None:
+    """scores.png: the score against v (a diagonal sweep, one line per setting, with MAE and MAC_V
+    beside it) or a v_F x v_O heatmap per panel."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    if not len(table):
+        return
+    panel_keys = [k for k in grid_keys if k not in ("v_f", "v_o", "v")]
+    groups = list(table.groupby(panel_keys, sort=True)) if panel_keys else [((), table)]
+
+    def name(values):
+        values = values if isinstance(values, tuple) else (values,)
+        return ", ".join(f"{k}={v}" for k, v in zip(panel_keys, values)) or "score"
+
+    if "v" in grid_keys:
+        fig, axes = plt.subplots(1, 3, figsize=(15, 4.5), constrained_layout=True)
+        for values, panel in groups:
+            panel = panel.sort_values("v")
+            for ax, metric in zip(axes, ("score", "mae", "mac_v")):
+                ax.plot(panel["v"], panel[metric], marker="o", label=name(values))
+        for ax, title in zip(axes, ("score (lower is better)", "MAE of the effective forecast (kWh)",
+                                    "MAC_V: vertical change (kWh)")):
+            ax.set(title=title, xlabel="commitment v = v_F = v_O (h)", xticks=sorted(table["v"].unique()))
+        axes[0].legend(fontsize=8)
+    elif {"v_f", "v_o"} <= set(grid_keys):
+        fig, axes = plt.subplots(1, len(groups), figsize=(5.5 * len(groups), 4.5), constrained_layout=True,
+                                 squeeze=False)
+        for ax, (values, panel) in zip(axes[0], groups):
+            grid = panel.pivot_table(index="v_f", columns="v_o", values="score", aggfunc="first")
+            image = ax.imshow(grid.to_numpy(), origin="lower", cmap="viridis_r")
+            ax.set(title=name(values), xlabel="v_O (h)", ylabel="v_F (h)",
+                   xticks=np.arange(grid.shape[1]), xticklabels=grid.columns,
+                   yticks=np.arange(grid.shape[0]), yticklabels=grid.index)
+            fig.colorbar(image, ax=ax, label="score")
+    else:
+        return
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
