@@ -67,6 +67,8 @@ def test_sweep_runs_on_dask_stores_cells_and_resumes(tmp_path, capsys):
 
     csv = pd.read_csv(tmp_path / "results.csv")
     assert len(csv) == 6 and {"score", "score_no_switching", "mae", "mac_v", "issued_mae"} <= set(csv.columns)
+    study = csv.study_score == csv.score.where(csv.switching_costs, csv.score_no_switching)
+    assert study.all()  # without switching costs the study reports mean(cost, carbon)
     md = (tmp_path / "tables.md").read_text()
     assert "## switching_costs=False" in md and "## switching_costs=True" in md
     assert "| v_F \\ v_O | 1 | 2 |" in md
@@ -82,7 +84,7 @@ def test_sweep_runs_on_dask_stores_cells_and_resumes(tmp_path, capsys):
 def test_correlation_table_hand_case():
     from ems_bringup.sweep import correlation_lines
 
-    table = pd.DataFrame({"score": [1.0, 2.0, 3.0, 4.0], "mae": [2.0, 4.0, 6.0, 8.0], "mac_v": [4.0, 3.0, 2.0, 1.0],
+    table = pd.DataFrame({"study_score": [1.0, 2.0, 3.0, 4.0], "mae": [2.0, 4.0, 6.0, 8.0], "mac_v": [4.0, 3.0, 2.0, 1.0],
                           "mac_h": [1.0, 0.0, 0.0, 1.0], "es": [5.0] * 4, "sdc_v": [None] * 4, "sdc_h": [1.0, 2.0, 3.0, 5.0]})
     row = correlation_lines(table, ["v"])[-2]
     cells = [c.strip() for c in row.strip("|").split("|")]

@@ -175,8 +175,10 @@ def collect(store: pathlib.Path, ids: list[str], grid_keys: list[str]) -> pd.Dat
         path = store / f"{cid}.json"
         if path.exists():
             doc = json.loads(path.read_text())
-            config = {**doc["config"], "v": doc["config"]["v_f"]}
-            rows.append({**{k: config[k] for k in grid_keys}, **doc["result"]})
+            config, result = {**doc["config"], "v": doc["config"]["v_f"]}, doc["result"]
+            # the study's score: with switching costs mean(cost, carbon, grid), without mean(cost, carbon)
+            study = result["score"] if config["switching_costs"] else result["score_no_switching"]
+            rows.append({**{k: config[k] for k in grid_keys}, **result, "study_score": study})
     return pd.DataFrame(rows)
 
 
@@ -185,23 +187,25 @@ def write_tables(table: pd.DataFrame, grid_keys: list[str], out: pathlib.Path) -
     setting with v across, like the study's diagonal table; otherwise v_F rows x v_O columns, one
     panel per setting of the other grid keys."""
     table.to_csv(out / "results.csv", index=False, float_format="%.10g")
-    lines = ["# Sweep results", "", "Score (with the run's switching-cost setting; lower is better, 1 = no battery).", ""]
+    lines = ["# Sweep results", "",
+             "Score as the study reports it (lower is better, 1 = no battery): mean(cost, carbon, grid) for runs",
+             "with switching costs, mean(cost, carbon) for runs without.", ""]
     panel_keys = [k for k in grid_keys if k not in ("v_f", "v_o", "v")]
     if "v" in grid_keys and len(table):
         label = (table[panel_keys].apply(lambda r: ", ".join(f"{k}={r[k]}" for k in panel_keys), axis=1)
                  if panel_keys else pd.Series("score", table.index))
-        grid = table.assign(setting=label).pivot_table(index="setting", columns="v", values="score", aggfunc="first")
-        lines += _markdown_grid(grid, "setting \\ v" if panel_keys else "v")
+        grid = table.assign(setting=label).pivot_table(index="setting", columns="v", values="study_score", aggfunc="first")
+        lines += _markdown_grid(grid, "setting \\ v" if panel_keys else "v") + [""]
     elif len(table):
         groups = table.groupby(panel_keys, sort=True) if panel_keys else [((), table)]
         for values, panel in groups:
             values = values if isinstance(values, tuple) else (values,)
             lines += [f"## {', '.join(f'{k}={v}' for k, v in zip(panel_keys, values)) or 'all cells'}", ""]
             if {"v_f", "v_o"} <= set(grid_keys):
-                grid = panel.pivot_table(index="v_f", columns="v_o", values="score", aggfunc="first")
+                grid = panel.pivot_table(index="v_f", columns="v_o", values="study_score", aggfunc="first")
                 lines += _markdown_grid(grid, "v_F \\ v_O")
             else:
-                lines += _markdown_grid(panel.set_index(panel_keys or panel.index)[["score", "score_no_switching", "mae"]], "")
+                lines += _markdown_grid(panel.set_index(panel_keys or panel.index)[["study_score", "score", "score_no_switching", "mae"]], "")
             lines.append("")
     lines += correlation_lines(table, grid_keys)
     (out / "tables.md").write_text("\n".join(lines))
@@ -223,8 +227,8 @@ def correlation_lines(table: pd.DataFrame, grid_keys: list[str]) -> list[str]:
         cells = []
         for m in CORRELATED:
             x = pd.to_numeric(group.get(m), errors="coerce") if m in group else None
-            ok = x is not None and x.notna().sum() >= 3 and x.std() > 0 and group["score"].std() > 0
-            cells.append(f"{x.corr(group['score']):.2f}" if ok else "")
+            ok = x is not None and x.notna().sum() >= 3 and x.std() > 0 and group["study_score"].std() > 0
+            cells.append(f"{x.corr(group['study_score']):.2f}" if ok else "")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return lines + [""]
 
@@ -260,7 +264,7 @@ def plot_sweep(table: pd.DataFrame, grid_keys: list[str], path: pathlib.Path) ->
         fig, axes = plt.subplots(1, 3, figsize=(15, 4.5), constrained_layout=True)
         for values, panel in groups:
             panel = panel.sort_values("v")
-            for ax, metric in zip(axes, ("score", "mae", "mac_v")):
+            for ax, metric in zip(axes, ("study_score", "mae", "mac_v")):
                 ax.plot(panel["v"], panel[metric], marker="o", label=name(values))
         for ax, title in zip(axes, ("score (lower is better)", "MAE of the effective forecast (kWh)",
                                     "MAC_V: vertical change (kWh)")):
@@ -270,7 +274,7 @@ def plot_sweep(table: pd.DataFrame, grid_keys: list[str], path: pathlib.Path) ->
         fig, axes = plt.subplots(1, len(groups), figsize=(5.5 * len(groups), 4.5), constrained_layout=True,
                                  squeeze=False)
         for ax, (values, panel) in zip(axes[0], groups):
-            grid = panel.pivot_table(index="v_f", columns="v_o", values="score", aggfunc="first")
+            grid = panel.pivot_table(index="v_f", columns="v_o", values="study_score", aggfunc="first")
             image = ax.imshow(grid.to_numpy(), origin="lower", cmap="viridis_r")
             ax.set(title=name(values), xlabel="v_O (h)", ylabel="v_F (h)",
                    xticks=np.arange(grid.shape[1]), xticklabels=grid.columns,
