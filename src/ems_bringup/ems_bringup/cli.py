@@ -85,6 +85,15 @@ def _sweep(args) -> int:
     return 0
 
 
+def _theory(args) -> int:
+    from .theory import write_theory
+
+    fits = write_theory(args.dir)
+    print(json.dumps({name: {k: round(v, 6) for k, v in fit.items() if k not in ("v", "score")}
+                      for name, fit in fits.items()}, indent=2))
+    return 0
+
+
 def _train(args) -> int:
     from ems_forecaster.factory import default_model_path
     from ems_forecaster.training import evaluate, train_from_phase
@@ -116,6 +125,9 @@ def main(argv=None) -> int:
     sweep.add_argument("--out", required=True)
     sweep.add_argument("--quiet", action="store_true", help="no progress bar")
     sweep.set_defaults(func=_sweep)
+    theory = sub.add_parser("theory", help="fit the study's performance bound to a diagonal sweep (theory.json, .png)")
+    theory.add_argument("dir", help="an ems sweep --grid v=... output folder")
+    theory.set_defaults(func=_theory)
     report = sub.add_parser("report", help="redraw report.png of a run folder")
     report.add_argument("dir")
     report.set_defaults(func=_report)
