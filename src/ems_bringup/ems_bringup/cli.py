@@ -85,6 +85,24 @@ def _sweep(args) -> int:
     return 0
 
 
+def _compare(args) -> int:
+    import pandas as pd
+
+    from .report import plot_net_load_comparison
+
+    runs = {}
+    for item in args.runs:
+        label, sep, folder = item.partition("=")
+        folder = folder if sep else label
+        path = pathlib.Path(folder) / "timeseries.csv"
+        if not path.exists():
+            raise ConfigError(f"runs: {path} does not exist")
+        runs[label] = pd.read_csv(path)
+    plot_net_load_comparison(args.out, runs, args.week_start)
+    print(args.out)
+    return 0
+
+
 def _theory(args) -> int:
     from .theory import write_theory
 
@@ -125,6 +143,11 @@ def main(argv=None) -> int:
     sweep.add_argument("--out", required=True)
     sweep.add_argument("--quiet", action="store_true", help="no progress bar")
     sweep.set_defaults(func=_sweep)
+    compare = sub.add_parser("compare", help="net load of several runs in one figure (e.g. oracle vs EMS)")
+    compare.add_argument("runs", nargs="+", metavar="LABEL=RUN_DIR", help="run folders with timeseries.csv")
+    compare.add_argument("--out", default="compare.png")
+    compare.add_argument("--week-start", type=int, help="first hour of the week shown (default: mid-run)")
+    compare.set_defaults(func=_compare)
     theory = sub.add_parser("theory", help="fit the study's performance bound to a diagonal sweep (theory.json, .png)")
     theory.add_argument("dir", help="an ems sweep --grid v=... output folder")
     theory.set_defaults(func=_theory)

@@ -110,3 +110,32 @@ def plot_calibration(path, result) -> bool:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return True
+
+
+def plot_net_load_comparison(path, runs: dict, week_start: int | None = None) -> None:
+    """compare.png: the district net consumption of several runs over one week (no battery in grey)
+    and the distribution of hourly ramps over the whole run, e.g. the oracle against the EMS,
+    with and without switching costs. ``runs`` maps a label to a run's timeseries DataFrame."""
+    district = {label: ts.groupby("step")[["net_consumption_kwh", "net_consumption_no_battery_kwh"]].sum()
+                for label, ts in runs.items()}
+    first = next(iter(district.values()))
+    steps = first.index.to_numpy()
+    if week_start is None:
+        week_start = int(steps[len(steps) // 2])
+    week = slice(week_start, week_start + 167)
+    fig, axes = plt.subplots(1, 2, figsize=(16, 5), gridspec_kw={"width_ratios": [2.2, 1]}, constrained_layout=True)
+    ax = axes[0]
+    ax.plot(first.loc[week, "net_consumption_no_battery_kwh"], color="0.65", lw=2, label="no battery")
+    for label, frame in district.items():
+        ax.plot(frame.loc[week, "net_consumption_kwh"], lw=1.2, label=label)
+    ax.axhline(0, color="k", lw=0.5)
+    ax.set(title=f"District net consumption, hours {week_start}-{week_start + 167}", xlabel="hour", ylabel="kWh")
+    ax.legend(fontsize=8)
+    ax = axes[1]
+    ramps = [np.abs(np.diff(first["net_consumption_no_battery_kwh"].to_numpy()))]
+    ramps += [np.abs(np.diff(frame["net_consumption_kwh"].to_numpy())) for frame in district.values()]
+    ax.boxplot(ramps, showfliers=False)
+    ax.set_xticks(range(1, len(ramps) + 1), ["no battery", *district], rotation=20, ha="right", fontsize=8)
+    ax.set(title="Hourly ramp |net_t - net_t-1| over the run (switching)", ylabel="kWh")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
