@@ -100,3 +100,29 @@ def test_forecast_service_revises_every_v_f_hours():
     assert f.horizon == H + 2 and f.next_origin_step == 11
     np.testing.assert_array_equal(f.point[0], np.arange(8.0, 14.0))
     assert f.scenarios.shape == (1, B, H + 2) and f.weights.tolist() == [1.0]
+
+
+def test_revision_blend_keeps_lead_one_and_smooths_far_leads():
+    class Ramp:  # each issue forecasts origin + lead, plus a jump of 10 at every origin
+        def observe(self, *args):
+            pass
+
+        def forecast(self, origin, n):
+            return np.tile(10.0 * origin + np.arange(n, dtype=float), (B, 1))
+
+    plain = ForecastService(Ramp(), v_f=1, horizon=4, first_step=1, method="x")
+    blended = ForecastService(Ramp(), v_f=1, horizon=4, first_step=1, method="x", revision_blend=0.6)
+    exog = np.zeros(20)
+    for step in (1, 2):
+        a = plain.on_observation(step, np.ones(B), np.zeros(B), exog)
+        b = blended.on_observation(step, np.ones(B), np.zeros(B), exog)
+    np.testing.assert_array_equal(b.point[:, 0], a.point[:, 0])  # lead 1: the fresh forecast
+    # lead j (0-based) of issue 2 blends with lead j + 1 of issue 1 with weight 0.6 j / 3
+    prev = 10.0 + np.arange(4.0)
+    fresh = 20.0 + np.arange(4.0)
+    w = 0.6 * np.arange(3) / 3
+    np.testing.assert_allclose(b.point[0, :3], (1 - w) * fresh[:3] + w * prev[1:])
+    assert b.point[0, 3] == fresh[3]  # the last lead has no overlap with issue 1
+    assert np.abs(b.point[0, :3] - prev[1:]).mean() < np.abs(a.point[0, :3] - prev[1:]).mean()  # MAC_V falls
+    with pytest.raises(ValueError, match="revision_blend"):
+        ForecastService(Ramp(), 1, 4, 1, "x", revision_blend=1.0)

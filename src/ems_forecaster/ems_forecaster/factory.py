@@ -69,6 +69,7 @@ def make_forecast_service(params: dict, progress: bool = True) -> ForecastServic
     n_scenarios = int(params.get("n_scenarios", 75))
     first_step = int(params.get("start_step", 0)) + 1
     n_leads = horizon + v_f - 1
+    blend = float(params.get("revision_blend", 0.0))
     if mode == "perfect" or (mode == "scenarios" and generator_name == "perfect"):
         from ems_sim.dataset import load_phase
 
@@ -87,7 +88,7 @@ def make_forecast_service(params: dict, progress: bool = True) -> ForecastServic
     model = load_or_train(n_leads, seed, path, progress)
     forecaster = OnlineForecaster(model)
     if mode == "point":
-        return ForecastService(forecaster, v_f, horizon, first_step, "lgbm+linear/point")
+        return ForecastService(forecaster, v_f, horizon, first_step, "lgbm+linear/point", revision_blend=blend)
     library = None
     if generator_name == "residual_trajectories":
         from .scenarios import load_or_fit_library
@@ -95,4 +96,4 @@ def make_forecast_service(params: dict, progress: bool = True) -> ForecastServic
         library = load_or_fit_library(model, path, progress)
     generator = make_generator(generator_name, n_scenarios, seed, library)
     return ForecastService(forecaster, v_f, horizon, first_step, f"lgbm+linear/{generator_name}",
-                           generator, forecaster.level if library is not None else None)
+                           generator, forecaster.level if library is not None else None, blend)

@@ -29,12 +29,21 @@ class ForecastService:
 
     With a scenario ``generator`` each issue carries its N equiprobable scenarios around the point
     forecast; ``level`` (if given) returns the buildings' load levels the generator scales by.
+
+    Stability-aware revision (``revision_blend`` = w > 0): each fresh point forecast is blended
+    with the previous issue on the target hours both cover, with a weight that rises linearly from
+    0 at the first lead to w at the last: the near leads, which the plan applies, stay fresh; the far
+    ones change less from issue to issue (lower MAC_V). Causal: it reads only the previous issue.
     """
 
     def __init__(self, forecaster, v_f: int, horizon: int, first_step: int, method: str,
-                 generator=None, level=None):
+                 generator=None, level=None, revision_blend: float = 0.0):
         if v_f < 1 or horizon < 1:
             raise ValueError(f"v_f, horizon: must be >= 1, got {v_f}, {horizon}")
+        if not 0.0 <= revision_blend < 1.0:
+            raise ValueError(f"revision_blend: expected a weight in [0, 1), got {revision_blend}")
+        self.revision_blend = float(revision_blend)
+        self._last: IssuedForecast | None = None
         self.forecaster = forecaster
         self.v_f = int(v_f)
         self.horizon = int(horizon)
@@ -57,13 +66,19 @@ class ForecastService:
         if not self.is_revision_step(step):
             return None
         point = np.ascontiguousarray(self.forecaster.forecast(step, self.n_leads), dtype=float)
+        if self.revision_blend and self._last is not None:
+            shift = step - self._last.origin_step
+            overlap = self.n_leads - shift
+            if overlap > 0:
+                w = self.revision_blend * np.arange(self.n_leads)[:overlap] / max(1, self.n_leads - 1)
+                point[:, :overlap] = (1.0 - w) * point[:, :overlap] + w * self._last.point[:, shift:]
         if self.generator is None:
             scenarios = point[np.newaxis]
         else:
             level = None if self.level is None else self.level()
             scenarios = np.ascontiguousarray(self.generator.draw(step, point, level))
         n = scenarios.shape[0]
-        return IssuedForecast(
+        self._last = IssuedForecast(
             origin_step=step,
             next_origin_step=step + self.v_f,
             point=point,
@@ -71,3 +86,4 @@ class ForecastService:
             weights=np.full(n, 1.0 / n),
             method=self.method,
         )
+        return self._last
