@@ -78,7 +78,6 @@ def cell_id(point: dict) -> str:
 
 def run_cell(cfg: dict) -> dict:
     """One closed loop in this process; the row of results.csv (KPIs and forecast metrics)."""
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
     from .inproc import run_inproc
 
     res = run_inproc(cfg, progress=False)
