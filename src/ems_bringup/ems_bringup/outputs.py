@@ -27,6 +27,11 @@ def kpis_from_timeseries(ts: pd.DataFrame) -> dict:
                          hourly["price_per_kwh"].to_numpy(), hourly["carbon_kg_per_kwh"].to_numpy())
 
 
+def fallback_hours(ts: pd.DataFrame) -> int:
+    """Hours of a run's timeseries whose battery energy came from the fallback, not a plan."""
+    return int(ts.groupby("step")["plan_status"].first().str.startswith("fallback").sum())
+
+
 def forecast_summary(report: dict) -> dict:
     """The forecast metrics of the last MetricsReport: effective and issued; MAE by lead and the
     PIT histogram as lists."""
@@ -50,13 +55,12 @@ def write_outputs(out: pathlib.Path, cfg: dict, ts: pd.DataFrame, report: dict, 
     out.mkdir(parents=True, exist_ok=True)
     ts.to_csv(out / "timeseries.csv", index=False, float_format="%.17g")
     kpis = kpis_from_timeseries(ts)
-    fallbacks = ts.groupby("step")["plan_status"].first()
     result = {
         "kpis": {k: kpis[k] for k in KPI_KEYS},
         "kpis_detail": kpis,
         "forecast": forecast_summary(report),
         "online_metrics_last_step": report,
-        "fallback_hours": int((fallbacks.str.startswith("fallback")).sum()),
+        "fallback_hours": fallback_hours(ts),
         "mode": mode,
         "timings": timings,
         "config": cfg,

@@ -23,7 +23,7 @@ import pandas as pd
 from tqdm import tqdm
 
 from .config import KEYS, ConfigError, load_config
-from .outputs import FORECAST_METRICS, KPI_KEYS, forecast_summary, kpis_from_timeseries
+from .outputs import FORECAST_METRICS, KPI_KEYS, fallback_hours, forecast_summary, kpis_from_timeseries
 
 # Results of a cell beside its grid values (the study's tables are of the score).
 ROW_METRICS = KPI_KEYS + FORECAST_METRICS
@@ -83,11 +83,10 @@ def run_cell(cfg: dict) -> dict:
     res = run_inproc(cfg, progress=False)
     kpis = kpis_from_timeseries(res["timeseries"])
     forecast = forecast_summary(res["metrics"])
-    fallbacks = res["timeseries"].groupby("step")["plan_status"].first().str.startswith("fallback").sum()
     row = {k: kpis[k] for k in KPI_KEYS}
     for group, prefix in (("effective", ""), ("issued", "issued_")):
         row.update({prefix + m: forecast[group].get(m) for m in FORECAST_METRICS})
-    row.update(fallback_hours=int(fallbacks), wall_s=res["timings"]["wall_s"], solve_s=res["timings"]["solve_s"])
+    row.update(fallback_hours=fallback_hours(res["timeseries"]), wall_s=res["timings"]["wall_s"], solve_s=res["timings"]["solve_s"])
     return row
 
 

@@ -70,7 +70,7 @@ def make_forecast_service(params: dict, progress: bool = True) -> ForecastServic
     first_step = int(params.get("start_step", 0)) + 1
     n_leads = horizon + v_f - 1
     blend = float(params.get("revision_blend", 0.0))
-    if mode == "perfect" or (mode == "scenarios" and generator_name == "perfect"):
+    if not uses_model(params):
         from ems_sim.dataset import load_phase
 
         from .online import PerfectForecaster
@@ -85,7 +85,7 @@ def make_forecast_service(params: dict, progress: bool = True) -> ForecastServic
     from .online import OnlineForecaster
 
     path = model_path(n_leads, seed, params.get("model_path") or None)
-    model = load_or_train(n_leads, seed, path, progress)
+    model = load_or_train(n_leads, seed, path, progress)  # as `prepare`: cached, trained only if missing
     forecaster = OnlineForecaster(model)
     if mode == "point":
         return ForecastService(forecaster, v_f, horizon, first_step, "lgbm+linear/point", revision_blend=blend)
