@@ -17,5 +17,6 @@
     seed: 0
     plan_timeout_s: 30.0       # lock-step wait for a plan before the fallback [s wall]
     model_efficiency: 0.9110434  # one-way efficiency the FHC plans with (sqrt 0.83); 0 = from the community
+    plant_iterations: 0        # plant-aware FHC: re-solves with the plan's power-dependent efficiency (0 = constant)
     model_path: ""             # trained forecaster; empty = the default under models/
     revision_blend: 0.0        # stability-aware revision: weight of the previous issue at the last lead (0 = off)

@@ -15,7 +15,7 @@ KEYS = {
     "phase": str, "buildings": str, "start_step": int, "hours": int, "v_f": int, "v_o": int,
     "horizon": int, "forecast": str, "generator": str, "n_scenarios": int, "switching_costs": bool,
     "solver": str, "seed": int, "plan_timeout_s": float, "model_efficiency": float, "model_path": str,
-    "revision_blend": float,
+    "revision_blend": float, "plant_iterations": int,
 }
 SOLVERS = ("ipopt", "piqp")
 
@@ -94,6 +94,8 @@ def validate(cfg: dict) -> None:
             raise ConfigError(f"{key}: must be >= 1, got {cfg[key]}")
     if not 0.0 <= cfg["revision_blend"] < 1.0:
         raise ConfigError(f"revision_blend: expected a weight in [0, 1), got {cfg['revision_blend']}")
+    if cfg["plant_iterations"] < 0:
+        raise ConfigError(f"plant_iterations: must be >= 0, got {cfg['plant_iterations']}")
     if cfg["seed"] < 0:
         raise ConfigError(f"seed: must be >= 0, got {cfg['seed']}")
     if cfg["v_o"] > cfg["v_f"]:

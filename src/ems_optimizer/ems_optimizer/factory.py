@@ -35,4 +35,5 @@ def make_planner(params: dict, n_buildings: int) -> Planner:
         solver=str(params.get("solver", "piqp")),
     )
     return Planner(problem, v_o, int(params.get("start_step", 0)) + 1,
-                   float(params.get("model_efficiency", DEFAULT_MODEL_EFFICIENCY)))
+                   float(params.get("model_efficiency", DEFAULT_MODEL_EFFICIENCY)),
+                   int(params.get("plant_iterations", 0)))

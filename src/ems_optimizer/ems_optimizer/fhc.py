@@ -105,7 +105,7 @@ class FhcProblem:
 
         # Parameter vector, in this order; `solve` fills it from the same names. Pieces j = 1..N
         # of the cost and carbon functions (piece 0 is u >= 0, a bound); all N + 1 of the ramp's.
-        self._p_sizes = {"soc0": B, "eta": B, "power": B, "inv_capacity": B,
+        self._p_sizes = {"soc0": B, "eta": B * H, "power": B, "inv_capacity": B,
                          "cost_slope": H * N, "cost_icpt": H * N,
                          "carbon_slope": B * H * N, "carbon_icpt": B * H * N}
         if ramp:
@@ -133,7 +133,7 @@ class FhcProblem:
         parts = ca.vertsplit(x, list(np.cumsum([0] + x_sizes)))
         c, d, soc = (mat(v, B, H) for v in parts[:3])
         X, u_p, u_e = parts[3], parts[4], parts[5]
-        eta = col(par["eta"])
+        eta = mat(par["eta"], B, H)
         soc_prev = ca.horzcat(par["soc0"], soc[:, :-1])
 
         g_eq = [ca.vec((soc - soc_prev - eta * c + d / eta).T), ca.sum1(c - d).T - X]
@@ -180,12 +180,16 @@ class FhcProblem:
         weights[s] > 0 its weight in the objective (1/N for equiprobable scenarios);
         price and carbon >= 0; prev_district_net the last measured district net consumption
         (the ramp before hour 0). soc0 is clipped into [0, capacity]: capacity fade can leave
-        SOC a hair above capacity. A solver failure is reported in `status`, never raised.
+        SOC a hair above capacity. efficiency is one-way, per building (B,) or per building and
+        hour (B, H) (a plant-aware planner's power-dependent efficiency). A solver failure is reported in `status`, never raised.
         """
         B, H, N = self.n_buildings, self.horizon, self.n_scenarios
-        soc0, capacity, power, eta = (_array(name, v, (B,)) for name, v in (
-            ("soc0", soc0), ("capacity", capacity), ("nominal_power", nominal_power),
-            ("efficiency", efficiency)))
+        soc0, capacity, power = (_array(name, v, (B,)) for name, v in (
+            ("soc0", soc0), ("capacity", capacity), ("nominal_power", nominal_power)))
+        eta = np.array(efficiency, dtype=float)
+        if eta.shape == (B,):
+            eta = np.repeat(eta[:, None], H, axis=1)
+        eta = _array("efficiency", eta, (B, H))
         forecast = _array("forecast", forecast, (N, B, H))
         weights = _array("weights", weights, (N,))
         price, carbon = _array("price", price, (H,)), _array("carbon", carbon, (H,))

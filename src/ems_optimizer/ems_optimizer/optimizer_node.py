@@ -36,7 +36,7 @@ class OptimizerNode(Node):
         p = self.declare_parameters("", [
             ("start_step", 0), ("v_f", 1), ("v_o", 1), ("horizon", 24), ("switching_costs", True),
             ("solver", "piqp"), ("n_scenarios", 1), ("forecast", "point"),
-            ("model_efficiency", DEFAULT_MODEL_EFFICIENCY),
+            ("model_efficiency", DEFAULT_MODEL_EFFICIENCY), ("plant_iterations", 0),
         ])
         self.params = {x.name: x.value for x in p}
         self.planner = None  # built at the first observation, when the community's size is known

@@ -11,7 +11,8 @@ import dataclasses
 
 import numpy as np
 
-from .fhc import FhcProblem
+from .fhc import FhcProblem, FhcSolution
+from .plant import one_way_efficiency
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,15 +73,21 @@ class PlanResult:
 
 class Planner:
     """``model_efficiency``: the one-way efficiency the FHC model plans with; 0 means the square
-    root of the round-trip efficiency the community reports. A forecast with another number of
-    scenarios than ``problem`` has is planned with a sibling problem, built once on first use."""
+    root of the round-trip efficiency the community reports. ``plant_iterations`` > 0 makes it
+    plant-aware: up to that many re-solves, each with the power-dependent efficiency of the plan
+    before (plant.py). A forecast with another number of scenarios than ``problem`` has is
+    planned with a sibling problem, built once on first use."""
 
-    def __init__(self, problem: FhcProblem, v_o: int, first_step: int, model_efficiency: float = 0.0):
+    def __init__(self, problem: FhcProblem, v_o: int, first_step: int, model_efficiency: float = 0.0,
+                 plant_iterations: int = 0):
         if v_o < 1:
             raise ValueError(f"v_o: must be >= 1, got {v_o}")
         if not 0.0 <= model_efficiency <= 1.0:
             raise ValueError(f"model_efficiency: expected 0 (from the community) or a value in (0, 1], got {model_efficiency}")
+        if plant_iterations < 0:
+            raise ValueError(f"plant_iterations: expected a value >= 0, got {plant_iterations}")
         self.model_efficiency = float(model_efficiency)
+        self.plant_iterations = int(plant_iterations)
         self.problem = problem
         self._problems = {problem.n_scenarios: problem}
         self.v_o = int(v_o)
@@ -135,18 +142,8 @@ class Planner:
         n = forecast.scenarios.shape[0]
         if n not in self._problems:
             self._problems[n] = self.problem.with_scenarios(n)
-        solution = self._problems[n].solve(
-            soc0=state.soc_kwh,
-            capacity=state.capacity_kwh,
-            nominal_power=state.nominal_power_kw,
-            efficiency=np.full_like(state.efficiency, self.model_efficiency) if self.model_efficiency
-            else np.sqrt(state.efficiency),
-            forecast=forecast.scenarios[:, :, lead:lead + h],
-            weights=forecast.weights,
-            price=state.price_per_kwh[:h],
-            carbon=state.carbon_kg_per_kwh[:h],
-            prev_district_net=state.previous_district_net_kwh,
-        )
+        solution = self._solve(self._problems[n], state, forecast.scenarios[:, :, lead:lead + h],
+                               forecast.weights)
         ok = solution.status == "optimal"
         return PlanResult(
             origin_step=state.step,
@@ -159,3 +156,28 @@ class Planner:
             solver=solution.solver,
             status=solution.status,
         )
+
+    def _solve(self, problem: FhcProblem, state: PlanningState, scenarios: np.ndarray,
+               weights: np.ndarray) -> FhcSolution:
+        h = self.horizon
+        eta = (np.full_like(state.efficiency, self.model_efficiency) if self.model_efficiency
+               else np.sqrt(state.efficiency))
+        eta = np.repeat(eta[:, None], h, axis=1)
+        spent, best = 0.0, None
+        for _ in range(1 + self.plant_iterations):
+            solution = problem.solve(
+                soc0=state.soc_kwh, capacity=state.capacity_kwh, nominal_power=state.nominal_power_kw,
+                efficiency=eta, forecast=scenarios, weights=weights, price=state.price_per_kwh[:h],
+                carbon=state.carbon_kg_per_kwh[:h], prev_district_net=state.previous_district_net_kwh)
+            spent += solution.solve_time_s
+            if solution.status != "optimal":
+                solution = best or solution  # a failed re-solve keeps the last good plan
+                break
+            best = solution
+            if not self.plant_iterations:
+                break
+            plant_eta = one_way_efficiency(solution.energy_kwh, state.nominal_power_kw)
+            if np.max(np.abs(plant_eta - eta)) < 1e-9:
+                break
+            eta = plant_eta
+        return dataclasses.replace(solution, solve_time_s=spent)
