@@ -6,3 +6,33 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 for pkg in sorted((ROOT / "src").iterdir()):
     if (pkg / pkg.name / "__init__.py").exists():
         sys.path.insert(0, str(pkg))
+
+
+import os  # noqa: E402
+import subprocess  # noqa: E402
+
+import pytest  # noqa: E402
+
+
+def ems(*args, check=True, timeout=600):
+    """The `ems` command in a subprocess (the installed nodes, this environment)."""
+    proc = subprocess.run([sys.executable, "-m", "ems_bringup.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, env={**os.environ, "PYTHONPATH": os.environ.get("PYTHONPATH", "")})
+    if check and proc.returncode != 0:
+        raise AssertionError(f"ems {' '.join(args)} failed:\n{proc.stdout}\n{proc.stderr}")
+    return proc
+
+
+@pytest.fixture(scope="session")
+def small_model(tmp_path_factory):
+    """A small real model (few trees) so the graph tests do not wait for the full training."""
+    from ems_forecaster.model import NetLoadForecaster
+    from ems_sim.dataset import EXOGENOUS_COLUMNS, load_phase
+
+    data = load_phase("1")
+    model = NetLoadForecaster(24, seed=0, n_estimators=20)
+    model.fit(data.non_shiftable_load_kwh[:3000], data.solar_generation_kwh[:3000], data.exogenous[:3000],
+              EXOGENOUS_COLUMNS, progress=False)
+    path = tmp_path_factory.mktemp("model") / "small.pkl"
+    model.save(path)
+    return path

@@ -1,8 +1,6 @@
 """The closed loop through real node processes and DDS: equal to in-process, robust to bad input."""
 import json
 import os
-import subprocess
-import sys
 import threading
 import time
 
@@ -12,34 +10,13 @@ import pytest
 import yaml
 from rosbags.rosbag2 import Reader
 
+from conftest import ems
+
 pytestmark = pytest.mark.graph
 
 # The equality run is an end-to-end case: 72 h in CI, any size with EMS_TEST_HOURS (8760: the year).
 HOURS = int(os.environ.get("EMS_TEST_HOURS", "72"))
 WINDOW = ["--set", f"start_step={min(2000, 8760 - HOURS)}", "--set", f"hours={HOURS}"]
-
-
-def ems(*args, check=True, timeout=600):
-    proc = subprocess.run([sys.executable, "-m", "ems_bringup.cli", *args], capture_output=True, text=True,
-                          timeout=timeout, env={**os.environ, "PYTHONPATH": os.environ.get("PYTHONPATH", "")})
-    if check and proc.returncode != 0:
-        raise AssertionError(f"ems {' '.join(args)} failed:\n{proc.stdout}\n{proc.stderr}")
-    return proc
-
-
-@pytest.fixture(scope="module")
-def small_model(tmp_path_factory):
-    """A small real model (few trees) so the graph test does not wait for the full training."""
-    from ems_forecaster.model import NetLoadForecaster
-    from ems_sim.dataset import EXOGENOUS_COLUMNS, load_phase
-
-    data = load_phase("1")
-    model = NetLoadForecaster(24, seed=0, n_estimators=20)
-    model.fit(data.non_shiftable_load_kwh[:3000], data.solar_generation_kwh[:3000], data.exogenous[:3000],
-              EXOGENOUS_COLUMNS, progress=False)
-    path = tmp_path_factory.mktemp("model") / "small.pkl"
-    model.save(path)
-    return path
 
 
 SCENARIOS = ["--set", "generator=gaussian_proportional", "--set", "n_scenarios=8"]

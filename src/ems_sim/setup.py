@@ -12,5 +12,6 @@ setup(
     zip_safe=True,
     description="Simulated CityLearn 2022 community with CityLearn 1.8.0 battery physics, clock master and MCAP recorder.",
     license="Apache-2.0",
-    entry_points={"console_scripts": ['community_node = ems_sim.community_node:main']},
+    entry_points={"console_scripts": ['community_node = ems_sim.community_node:main',
+                                    'bag_player = ems_sim.bag_player:main']},
 )

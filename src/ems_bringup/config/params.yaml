@@ -9,7 +9,7 @@
     v_f: 1                     # forecast revision period [h]
     v_o: 1                     # re-optimisation period [h], v_o <= v_f
     horizon: 24                # optimiser horizon H [h]
-    forecast: "point"          # point | scenarios | perfect
+    forecast: "point"          # point | scenarios | perfect | replay
     generator: "gaussian_proportional"  # with forecast=scenarios: gaussian_proportional (the study's) | residual_trajectories | perfect
     n_scenarios: 75            # N equiprobable scenarios (forecast=scenarios)
     switching_costs: true      # lambda = 0.5 when true, 0 when false
@@ -18,5 +18,7 @@
     plan_timeout_s: 30.0       # lock-step wait for a plan before the fallback [s wall]
     model_efficiency: 0.9110434  # one-way efficiency the FHC plans with (sqrt 0.83); 0 = from the community
     plant_iterations: 0        # plant-aware FHC: re-solves with the plan's power-dependent efficiency (0 = constant)
+    bag_split_mb: 0            # start a new bag file past this size [MB]; 0 = one file
+    replay_bag: ""             # forecast=replay: issue the forecasts recorded in this bag (ems replay sets it)
     model_path: ""             # trained forecaster; empty = the default under models/
     revision_blend: 0.0        # stability-aware revision: weight of the previous issue at the last lead (0 = off)

@@ -24,27 +24,10 @@ def _run(args) -> int:
         from .inproc import run_inproc
 
         res = run_inproc(cfg, progress=not args.quiet)
-        result = write_outputs(out, cfg, res["timeseries"], res["metrics"], res["timings"], "inproc", res["forecasts"])
+        result = write_outputs(out, cfg, res["timeseries"], res["metrics"], res["timings"], "inproc", res["forecasts"],
+                               res["points"])
     else:
-        import pandas as pd
-
-        from .bag_summary import read_run_bag
-        from .graph import run_graph_processes, write_node_params
-
-        bag = out / "bag"
-        if bag.exists():
-            shutil.rmtree(bag)
-        raw_ts = out / "timeseries.csv"
-        params = write_node_params(out, {**cfg, "bag_path": str(bag), "timeseries_path": str(raw_ts)})
-        timings = run_graph_processes(params, out / "logs", cfg["hours"], cfg["start_step"], not args.quiet)
-        summary = read_run_bag(bag, cfg["start_step"])
-        timings.update(bag_messages=summary["counts"], solve_s=summary["solve_s"], n_solves=summary["n_solves"])
-        end = cfg["start_step"] + cfg["hours"]
-        if summary["metrics_step"] != end:
-            print(f"ems: warning: the bag's newest metrics report is of hour {summary['metrics_step']}, "
-                  f"not {end}: forecast metrics in kpis.json are partial", file=sys.stderr)
-        result = write_outputs(out, cfg, pd.read_csv(raw_ts), summary["metrics"], timings, "graph",
-                               summary["forecasts"])
+        result = _graph_run(cfg, out, args.quiet)
     k = result["kpis"]
     print(json.dumps({"score": k["score"], "cost": k["cost"], "carbon": k["carbon"], "grid": k["grid"],
                       "mae": result["forecast"]["effective"].get("mae"),
@@ -52,21 +35,130 @@ def _run(args) -> int:
     return 0
 
 
+def _graph_run(cfg: dict, out: pathlib.Path, quiet: bool, nodes=None, node_params: dict | None = None) -> dict:
+    """Run the graph (default: the four nodes) and write the run's outputs from its bag."""
+    import pandas as pd
+
+    from .bag_summary import read_run_bag
+    from .graph import NODES, run_graph_processes, write_node_params
+    from .outputs import write_outputs
+
+    bag = out / "bag"
+    if bag.exists():
+        shutil.rmtree(bag)
+    raw_ts = out / "timeseries.csv"
+    params = write_node_params(out, {**cfg, "bag_path": str(bag), "timeseries_path": str(raw_ts), **(node_params or {})})
+    timings = run_graph_processes(params, out / "logs", cfg["hours"], cfg["start_step"], not quiet, nodes=nodes or NODES)
+    summary = read_run_bag(bag, cfg["start_step"])
+    timings.update(bag_messages=summary["counts"], solve_s=summary["solve_s"], n_solves=summary["n_solves"])
+    end = cfg["start_step"] + cfg["hours"]
+    if summary["metrics_step"] != end:
+        print(f"ems: warning: the bag's newest metrics report is of hour {summary['metrics_step']}, "
+              f"not {end}: forecast metrics in kpis.json are partial", file=sys.stderr)
+    return write_outputs(out, cfg, pd.read_csv(raw_ts), summary["metrics"], timings, "graph",
+                         summary["forecasts"], summary["points"])
+
+
+def _replay(args) -> int:
+    """Replay a bag into live nodes: a forecaster (open loop) or an optimiser (re-plan)."""
+    from ems_sim.bag import bag_custom_data
+
+    from .replay import compare_forecasts, compare_plans, replay_config
+
+    bag = pathlib.Path(args.bag)
+    if not (bag / "metadata.yaml").exists() and not list(bag.glob("*.mcap")):
+        raise ConfigError(f"bag: {bag} is not a bag folder")
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = replay_config(args.config, bag_custom_data(bag), args.set, args.feed, bag)
+    from ems_forecaster.factory import prepare
+
+    from .graph import write_node_params
+    from .outputs import save_config
+
+    cfg["model_path"] = prepare(cfg, progress=not args.quiet)
+    save_config(out, cfg)
+    if args.feed == "optimizer":
+        nodes = (("ems_forecaster", "forecaster_node"), ("ems_optimizer", "optimizer_node"),
+                 ("ems_metrics", "metrics_node"), ("ems_sim", "community_node"))
+        _graph_run(cfg, out, args.quiet, nodes, {"data_bag": str(bag), "replay_bag": str(bag)})
+        comparison = compare_plans(bag, out)
+    else:
+        from .graph import run_graph_processes
+
+        new_bag = out / "bag"
+        if new_bag.exists():
+            shutil.rmtree(new_bag)
+        params = write_node_params(out, {**cfg, "bag": str(bag), "bag_path": str(new_bag), "rate": args.rate,
+                                         "topics": "/ems/observation", "wait_for": "forecast",
+                                         "expected_subscribers": 2})
+        nodes = (("ems_forecaster", "forecaster_node"), ("ems_metrics", "metrics_node"), ("ems_sim", "bag_player"))
+        run_graph_processes(params, out / "logs", cfg["hours"], cfg["start_step"], not args.quiet, nodes=nodes)
+        comparison = compare_forecasts(bag, new_bag)
+    (out / "replay.json").write_text(json.dumps(comparison, indent=1))
+    print(json.dumps(comparison["summary"]))
+    return 0
+
+
 def _report(args) -> int:
-    """Redraw a run folder's figures from its timeseries.csv, kpis.json and (if there) bag."""
+    """Redraw a run's figures from its files (timeseries.csv, kpis.json, bag) or from a bag alone."""
     import pandas as pd
 
     from .report import plot_figures
 
     out = pathlib.Path(args.dir)
-    result = json.loads((out / "kpis.json").read_text())
-    forecasts = None
-    if (out / "bag" / "metadata.yaml").exists():
+    bag = out if (out / "metadata.yaml").exists() or list(out.glob("*.mcap")) else out / "bag"
+    has_bag = bag.is_dir()
+    fan_hours = [int(h) for h in args.hours.split(",")] if args.hours else None
+    if (out / "timeseries.csv").exists() and (out / "kpis.json").exists():
+        ts, result = pd.read_csv(out / "timeseries.csv"), json.loads((out / "kpis.json").read_text())
+    elif has_bag:  # the bag alone
+        from .offline import metrics_from_bag, timeseries_from_bag
+        from .outputs import KPI_KEYS, forecast_summary
+
+        final = metrics_from_bag(bag)["final"]
+        ts, result = timeseries_from_bag(bag), {"kpis": {k: final[k] for k in KPI_KEYS},
+                                                "forecast": forecast_summary(final)}
+    else:
+        raise ConfigError(f"dir: {out} holds neither a run (timeseries.csv, kpis.json) nor a bag")
+    forecasts = points = None
+    if has_bag:
         from .bag_summary import read_run_bag
 
-        forecasts = read_run_bag(out / "bag", result["config"]["start_step"])["forecasts"]
-    plot_figures(out, pd.read_csv(out / "timeseries.csv"), result, forecasts)
-    print(out / "report.png")
+        summary = read_run_bag(bag, int(ts["step"].min()), fan_hours)
+        forecasts, points = summary["forecasts"], summary["points"]
+    figures = pathlib.Path(args.out) if args.out else (out if out != bag else out.parent)
+    figures.mkdir(parents=True, exist_ok=True)
+    plot_figures(figures, ts, result, forecasts, points, fan_hours)
+    print(figures / "report.png")
+    return 0
+
+
+def _metrics(args) -> int:
+    """Recompute every metric and KPI from a bag alone: metrics.json, daily.csv, daily.png."""
+    from .offline import metrics_from_bag, plot_daily
+
+    res = metrics_from_bag(args.bag)
+    out = pathlib.Path(args.out) if args.out else pathlib.Path(args.bag).parent / "offline"
+    out.mkdir(parents=True, exist_ok=True)
+    keys = sorted(set(res["final"]) | set(res["online"]))
+    differ = [k for k in keys if k not in res["online"] or k not in res["final"]
+              or abs(res["final"][k] - res["online"][k]) > 1e-9 * max(1.0, abs(res["online"][k]))]
+    (out / "metrics.json").write_text(json.dumps(
+        {"offline": res["final"], "online": res["online"], "online_step": res["online_step"],
+         "differ_from_online": differ}, indent=1))
+    res["daily"].to_csv(out / "daily.csv", index=False)
+    plot_daily(res["daily"], out / "daily.png")
+    f = res["final"]
+    print(json.dumps({k: f.get(k) for k in ("score", "cost", "carbon", "grid", "mae", "mac_v", "es")
+                      if k in f} | {"days": len(res["daily"]), "differ_from_online": differ, "out": str(out)}))
+    return 0
+
+
+def _repair(args) -> int:
+    from ems_sim.bag import repair_bag
+
+    print(json.dumps(repair_bag(args.bag)))
     return 0
 
 
@@ -151,9 +243,29 @@ def main(argv=None) -> int:
     theory = sub.add_parser("theory", help="fit the study's performance bound to a diagonal sweep (theory.json, .png)")
     theory.add_argument("dir", help="an ems sweep --grid v=... output folder")
     theory.set_defaults(func=_theory)
-    report = sub.add_parser("report", help="redraw report.png of a run folder")
-    report.add_argument("dir")
+    report = sub.add_parser("report", help="draw a run's figures from its folder or from a bag alone")
+    report.add_argument("dir", help="a run folder, or a bag folder")
+    report.add_argument("--hours", help="comma-separated forecast origins for the fan chart (default: every 12 h)")
+    report.add_argument("--out", help="folder for the figures (default: the run folder)")
     report.set_defaults(func=_report)
+    metrics = sub.add_parser("metrics", help="recompute every metric and KPI offline from a bag (with a daily table)")
+    metrics.add_argument("bag")
+    metrics.add_argument("--out", help="folder for metrics.json, daily.csv, daily.png (default: beside the bag)")
+    metrics.set_defaults(func=_metrics)
+    replay = sub.add_parser("replay", help="replay a bag into live nodes: a forecaster (open loop) or an optimiser (re-plan)")
+    replay.add_argument("bag")
+    replay.add_argument("--feed", choices=("forecaster", "optimizer"), required=True,
+                        help="forecaster: recorded observations into a new forecaster; optimizer: the recorded "
+                             "hours and forecasts into an optimiser (closed loop on the recorded data)")
+    replay.add_argument("--config", help="params YAML (default: ems_bringup's; the bag's run settings override it)")
+    replay.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
+    replay.add_argument("--rate", type=float, default=0.0, help="at most this many simulated hours per second (0: full speed)")
+    replay.add_argument("--out", required=True)
+    replay.add_argument("--quiet", action="store_true", help="no progress bars")
+    replay.set_defaults(func=_replay)
+    repair = sub.add_parser("repair", help="rewrite a bag whose writer died into a complete one")
+    repair.add_argument("bag")
+    repair.set_defaults(func=_repair)
     train = sub.add_parser("train", help="fit the global forecaster on buildings 1-5 and evaluate on 11-17")
     train.add_argument("--leads", type=int, default=24)
     train.add_argument("--seed", type=int, default=0)

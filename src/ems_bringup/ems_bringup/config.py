@@ -15,7 +15,7 @@ KEYS = {
     "phase": str, "buildings": str, "start_step": int, "hours": int, "v_f": int, "v_o": int,
     "horizon": int, "forecast": str, "generator": str, "n_scenarios": int, "switching_costs": bool,
     "solver": str, "seed": int, "plan_timeout_s": float, "model_efficiency": float, "model_path": str,
-    "revision_blend": float, "plant_iterations": int,
+    "revision_blend": float, "plant_iterations": int, "bag_split_mb": float, "replay_bag": str,
 }
 SOLVERS = ("ipopt", "piqp")
 
@@ -94,6 +94,10 @@ def validate(cfg: dict) -> None:
             raise ConfigError(f"{key}: must be >= 1, got {cfg[key]}")
     if not 0.0 <= cfg["revision_blend"] < 1.0:
         raise ConfigError(f"revision_blend: expected a weight in [0, 1), got {cfg['revision_blend']}")
+    if cfg["forecast"] == "replay" and not (pathlib.Path(cfg["replay_bag"]) / "metadata.yaml").exists():
+        raise ConfigError(f"replay_bag: {cfg['replay_bag']!r} is not a bag (forecast=replay needs one)")
+    if cfg["bag_split_mb"] < 0:
+        raise ConfigError(f"bag_split_mb: must be >= 0 (0 = one file), got {cfg['bag_split_mb']}")
     if cfg["plant_iterations"] < 0:
         raise ConfigError(f"plant_iterations: must be >= 0, got {cfg['plant_iterations']}")
     if cfg["seed"] < 0:

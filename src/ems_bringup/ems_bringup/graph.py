@@ -14,7 +14,7 @@ import time
 
 import yaml
 
-NODES = (  # package, executable; the community last, so it finds its subscribers
+NODES = (  # package, executable; the clock owner (community) last, so it finds its subscribers
     ("ems_forecaster", "forecaster_node"),
     ("ems_optimizer", "optimizer_node"),
     ("ems_metrics", "metrics_node"),
@@ -65,8 +65,13 @@ def _stop(procs: dict, timeout_s: float = 10.0) -> None:
 
 
 def run_graph_processes(params_file: pathlib.Path, log_dir: pathlib.Path, hours: int, start: int,
-                        progress: bool = True, env: dict | None = None, nodes=NODES) -> dict:
-    """Start the nodes (default: all four), follow /clock, return when the community has finished."""
+                        progress: bool = True, env: dict | None = None, nodes=NODES,
+                        wrap: dict[str, list[str]] | None = None) -> dict:
+    """Start the nodes (default: all four), follow /clock, return when the community has finished.
+
+    ``wrap`` maps a node name to a command prefix it is started under, e.g.
+    ``{"community_node": ["ip", "netns", "exec", "host1"]}`` to run it in a network namespace.
+    """
     env = env or graph_env()
     log_dir.mkdir(parents=True, exist_ok=True)
     procs, logs = {}, {}
@@ -75,18 +80,20 @@ def run_graph_processes(params_file: pathlib.Path, log_dir: pathlib.Path, hours:
         for package, name in nodes:
             logs[name] = open(log_dir / f"{name}.log", "w")
             procs[name] = subprocess.Popen(
-                [executable(package, name), "--ros-args", "--params-file", str(params_file)],
+                [*(wrap or {}).get(name, []), executable(package, name), "--ros-args", "--params-file",
+                 str(params_file)],
                 env=env, stdout=logs[name], stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        owner = nodes[-1][1]  # the clock owner (community or bag player): the run ends with it
         with _ClockFollower(env, total=hours, start=start, enabled=progress) as follower:
-            while procs["community_node"].poll() is None:
-                dead = [n for n, p in procs.items() if p.poll() is not None and n != "community_node"]
+            while procs[owner].poll() is None:
+                dead = [n for n, p in procs.items() if p.poll() is not None and n != owner]
                 if dead:
                     raise GraphError(f"{dead[0]} exited with code {procs[dead[0]].returncode} "
                                      f"(see {log_dir / (dead[0] + '.log')})")
                 follower.poll(0.2)
-        code = procs["community_node"].returncode
+        code = procs[owner].returncode
         if code != 0:
-            raise GraphError(f"community_node exited with code {code} (see {log_dir / 'community_node.log'})")
+            raise GraphError(f"{owner} exited with code {code} (see {log_dir / (owner + '.log')})")
         return {"wall_s": time.perf_counter() - t0}
     finally:
         _stop(procs)

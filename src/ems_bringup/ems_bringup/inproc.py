@@ -31,7 +31,7 @@ def run_inproc(cfg: dict, progress: bool = True) -> dict:
     metrics = MetricsService(cfg["horizon"], end_step=com.end)
     book = PlanBook(com.n_buildings)
     plans, status, solve_times, report = [], ["first hour: no battery energy"], [], {}
-    fan = {}  # the forecasts the report's fan chart shows
+    fan, points = {}, {}  # the forecasts the report's fan chart and revision plot show
 
     t0 = time.perf_counter()
     com.apply(com.start, np.zeros(com.n_buildings))
@@ -47,6 +47,7 @@ def run_inproc(cfg: dict, progress: bool = True) -> dict:
         if fc is not None:
             if is_fan_origin(fc.origin_step, com.start):
                 fan[fc.origin_step] = fc.scenarios
+            points[fc.origin_step] = fc.point
             metrics.on_forecast(fc.origin_step, fc.next_origin_step, fc.point,
                                 fc.scenarios if fc.scenarios.shape[0] > 1 else None)
             new_plans.append(planner.on_forecast(
@@ -65,5 +66,5 @@ def run_inproc(cfg: dict, progress: bool = True) -> dict:
     wall = time.perf_counter() - t0
     ts = com.timeseries()
     ts["plan_status"] = np.repeat(np.array(status), com.n_buildings)
-    return {"timeseries": ts, "metrics": report, "plans": plans, "forecasts": fan,
+    return {"timeseries": ts, "metrics": report, "plans": plans, "forecasts": fan, "points": points,
             "timings": {"wall_s": wall, "solve_s": float(np.sum(solve_times)), "n_solves": len(solve_times)}}

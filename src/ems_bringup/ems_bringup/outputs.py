@@ -51,7 +51,7 @@ def _numbered(report: dict, stem: str) -> list:
 
 
 def write_outputs(out: pathlib.Path, cfg: dict, ts: pd.DataFrame, report: dict, timings: dict,
-                  mode: str, forecasts: dict | None = None) -> dict:
+                  mode: str, forecasts: dict | None = None, points: dict | None = None) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     ts.to_csv(out / "timeseries.csv", index=False, float_format="%.17g")
     kpis = kpis_from_timeseries(ts)
@@ -69,7 +69,7 @@ def write_outputs(out: pathlib.Path, cfg: dict, ts: pd.DataFrame, report: dict, 
     save_config(out, cfg)
     from .report import plot_figures
 
-    plot_figures(out, ts, result, forecasts)
+    plot_figures(out, ts, result, forecasts, points)
     return result
 
 

@@ -1,5 +1,6 @@
 """A run's figures: report.png (net load with and without the EMS, SOC, a forecast fan chart, the
-KPIs) and, for scenario forecasts, calibration.png (PIT histograms, interval coverage)."""
+KPIs), revisions.png (how the forecasts of a few target hours were revised as they came closer)
+and, for scenario forecasts, calibration.png (PIT histograms, interval coverage)."""
 from __future__ import annotations
 
 import matplotlib
@@ -15,19 +16,27 @@ def is_fan_origin(origin: int, start: int) -> bool:
     return (origin - start) % FAN_EVERY_H == 0
 
 
-def plot_figures(out, ts, result, forecasts: dict | None = None) -> None:
-    """Every figure of a run folder."""
-    plot_report(out / "report.png", ts, result, forecasts)
+def plot_figures(out, ts, result, forecasts: dict | None = None, points: dict | None = None,
+                 fan_hours: list[int] | None = None) -> None:
+    """Every figure of a run folder. forecasts: origin -> [N, B, H_F] for the fan chart (origins
+    ``fan_hours``, default every 12 h of the week shown); points: origin -> [B, H_F] for the
+    revision plot (left out when not given)."""
+    plot_report(out / "report.png", ts, result, forecasts, fan_hours=fan_hours)
+    if points:
+        plot_revisions(out / "revisions.png", ts, points)
     if not plot_calibration(out / "calibration.png", result):
         (out / "calibration.png").unlink(missing_ok=True)  # a point run: no calibration to show
 
 
-def plot_report(path, ts, result, forecasts: dict | None = None, week_start: int | None = None) -> None:
+def plot_report(path, ts, result, forecasts: dict | None = None, week_start: int | None = None,
+                fan_hours: list[int] | None = None) -> None:
     district = ts.groupby("step")[["net_consumption_kwh", "net_consumption_no_battery_kwh"]].sum()
     steps = district.index.to_numpy()
     if week_start is None:
         offset = max(0, min(len(steps) - 168, len(steps) // 2))
         week_start = int(steps[0] + offset - offset % FAN_EVERY_H)
+        if fan_hours:
+            week_start = max(int(steps[0]), min(fan_hours) - 12)
     week = (steps >= week_start) & (steps < week_start + 168)
 
     fig, axes = plt.subplots(2, 2, figsize=(15, 9), constrained_layout=True)
@@ -48,7 +57,8 @@ def plot_report(path, ts, result, forecasts: dict | None = None, week_start: int
     actual = (ts.groupby("step")["net_consumption_no_battery_kwh"].sum())
     ax.plot(actual.loc[week_start:week_start + 167], color="k", lw=1.5, label="actual")
     if forecasts:
-        origins = [o for o in sorted(forecasts) if week_start <= o < week_start + 168 and is_fan_origin(o, week_start)]
+        origins = sorted(o for o in forecasts if week_start <= o < week_start + 168
+                         and (o in fan_hours if fan_hours else is_fan_origin(o, week_start)))
         for i, o in enumerate(origins):
             fc = np.asarray(forecasts[o])  # [N, B, L]
             district_fc = fc.sum(axis=1)
@@ -72,6 +82,32 @@ def plot_report(path, ts, result, forecasts: dict | None = None, week_start: int
     mae = result["forecast"]["effective"].get("mae")
     ax.set(title=f"KPIs (1 = no battery)   score {kpis['score']:.4f}" + (f", MAE {mae:.3f} kWh" if mae else ""),
            xlim=(0, max(1.2, max(kpis.values()) * 1.15)))
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_revisions(path, ts, points: dict, targets: list[int] | None = None) -> None:
+    """Vertical stability: each target hour's district forecast as issued 1 .. H_F hours ahead,
+    against what happened. points: origin -> point forecast [B, H_F]."""
+    actual = ts.groupby("step")["net_consumption_no_battery_kwh"].sum()
+    origins = sorted(points)
+    n_leads = np.asarray(points[origins[0]]).shape[1]
+    if targets is None:  # four hours of the middle day, once every origin before them is known
+        first = origins[0] + n_leads
+        mid = max(first, (origins[0] + origins[-1]) // 2)
+        targets = [t for t in (mid, mid + 6, mid + 12, mid + 18) if t in actual.index and t <= origins[-1]]
+    fig, ax = plt.subplots(figsize=(10, 5), constrained_layout=True)
+    for i, t in enumerate(targets):
+        leads = [t - o for o in origins if 0 <= t - o < n_leads]
+        values = [np.asarray(points[t - lead])[:, lead].sum() for lead in leads]
+        color = f"C{i}"
+        ax.plot(np.array(leads) + 1, values, "o-", color=color, ms=3, lw=1, label=f"hour {t}")
+        if t in actual.index:
+            ax.axhline(actual.loc[t], color=color, ls="--", lw=0.8)
+    ax.invert_xaxis()
+    ax.set(title="Forecast revisions of chosen target hours (dashed: actual)", xlabel="lead (hours ahead)",
+           ylabel="district uncontrollable net load, kWh")
+    ax.legend()
     fig.savefig(path, dpi=110)
     plt.close(fig)
 

@@ -6,7 +6,7 @@ import pathlib
 
 from .service import ForecastService
 
-FORECAST_MODES = ("point", "scenarios", "perfect")
+FORECAST_MODES = ("point", "scenarios", "perfect", "replay")  # replay: the forecasts of `replay_bag`
 
 
 def default_model_path(n_leads: int, seed: int) -> pathlib.Path:
@@ -52,8 +52,9 @@ def prepare(params: dict, progress: bool = True) -> str:
     return str(path)
 
 
-def make_forecast_service(params: dict, progress: bool = True) -> ForecastService:
-    """``forecast``: point (N = 1), scenarios (``generator``, ``n_scenarios``) or perfect (N = 1).
+def make_forecast_service(params: dict, progress: bool = True):
+    """``forecast``: point (N = 1), scenarios (``generator``, ``n_scenarios``), perfect (N = 1) or
+    replay (the forecasts recorded in ``replay_bag``, issued again at their origins).
 
     The ``perfect`` generator forecasts with the perfect forecaster: N copies of the real future.
     """
@@ -65,6 +66,10 @@ def make_forecast_service(params: dict, progress: bool = True) -> ForecastServic
     generator_name = str(params.get("generator", "gaussian_proportional"))
     if mode == "scenarios" and generator_name not in GENERATORS:
         raise ValueError(f"generator: unknown {generator_name!r}; choose one of {', '.join(GENERATORS)}")
+    if mode == "replay":
+        from .replay import RecordedForecasts
+
+        return RecordedForecasts(str(params.get("replay_bag", "")))
     v_f, horizon, seed = int(params["v_f"]), int(params["horizon"]), int(params.get("seed", 0))
     n_scenarios = int(params.get("n_scenarios", 75))
     first_step = int(params.get("start_step", 0)) + 1

@@ -36,7 +36,7 @@ class ForecasterNode(Node):
         p = self.declare_parameters("", [
             ("phase", "3"), ("buildings", ""), ("start_step", 0), ("v_f", 1), ("horizon", 24),
             ("forecast", "point"), ("generator", "gaussian_proportional"), ("n_scenarios", 75),
-            ("seed", 0), ("model_path", ""), ("revision_blend", 0.0),
+            ("seed", 0), ("model_path", ""), ("revision_blend", 0.0), ("replay_bag", ""),
         ])
         self.service = make_forecast_service({x.name: x.value for x in p})
         self.building_ids = None

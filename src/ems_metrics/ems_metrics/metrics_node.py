@@ -1,7 +1,6 @@
 """The metrics node: MAE, MAC, ES, SDC and the CityLearn KPIs, published every hour."""
 from __future__ import annotations
 
-import numpy as np
 import rclpy
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
@@ -37,9 +36,7 @@ class MetricsNode(Node):
 
     def on_observation(self, msg: CommunityObservation) -> None:
         try:
-            report = self.service.on_observation(msg.step, msg.net_consumption_kwh, msg.non_shiftable_load_kwh,
-                                                 msg.solar_generation_kwh, msg.previous_price_per_kwh,
-                                                 msg.previous_carbon_kg_per_kwh)
+            report = self.service.on_observation_msg(msg)
         except ValueError as exc:
             self.get_logger().error(f"observation {msg.step} rejected: {exc}")
             report = self.service.report()
@@ -48,18 +45,8 @@ class MetricsNode(Node):
         self.pub.publish(out)
 
     def on_forecast(self, msg: ScenarioForecast) -> None:
-        b, h, n = len(msg.building_ids), msg.horizon, msg.n_scenarios
         try:
-            point = np.asarray(msg.point, float)
-            if point.size != b * h or not np.all(np.isfinite(point)):
-                raise ValueError(f"point: expected {b}*{h} finite values, got {point.size}")
-            scenarios = None
-            if n > 1:
-                scenarios = np.asarray(msg.scenarios, float)
-                if scenarios.size != n * b * h:
-                    raise ValueError(f"scenarios: expected {n}*{b}*{h} values, got {scenarios.size}")
-                scenarios = scenarios.reshape(n, b, h)
-            self.service.on_forecast(msg.origin_step, msg.next_origin_step, point.reshape(b, h), scenarios)
+            self.service.on_forecast_msg(msg)
         except ValueError as exc:
             self.get_logger().error(f"forecast {msg.origin_step} rejected: {exc}")
 

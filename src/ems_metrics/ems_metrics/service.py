@@ -52,6 +52,26 @@ class MetricsService:
                 self.issued.observe_actual(step, actual)
                 self.effective.observe_actual(step, actual)
 
+    def on_observation_msg(self, msg) -> dict:
+        """From a CommunityObservation (rclpy's, or rosbags' from a bag: same field names)."""
+        return self.on_observation(msg.step, msg.net_consumption_kwh, msg.non_shiftable_load_kwh,
+                                   msg.solar_generation_kwh, msg.previous_price_per_kwh,
+                                   msg.previous_carbon_kg_per_kwh)
+
+    def on_forecast_msg(self, msg) -> None:
+        """From a ScenarioForecast; a malformed one raises ValueError naming the field."""
+        b, h, n = len(msg.building_ids), int(msg.horizon), int(msg.n_scenarios)
+        point = np.asarray(msg.point, float)
+        if point.size != b * h or not np.all(np.isfinite(point)):
+            raise ValueError(f"point: expected {b}*{h} finite values, got {point.size}")
+        scenarios = None
+        if n > 1:
+            scenarios = np.asarray(msg.scenarios, float)
+            if scenarios.size != n * b * h:
+                raise ValueError(f"scenarios: expected {n}*{b}*{h} values, got {scenarios.size}")
+            scenarios = scenarios.reshape(n, b, h)
+        self.on_forecast(int(msg.origin_step), int(msg.next_origin_step), point.reshape(b, h), scenarios)
+
     def report(self) -> dict:
         """Flat name -> value of everything known so far (NaN-free: unknown metrics are left out)."""
         out = {}

@@ -6,13 +6,9 @@ plan or 0 kWh and recording why. Every /ems topic and /clock goes to an MCAP bag
 """
 from __future__ import annotations
 
-import signal
-import threading
 import time
 
 import numpy as np
-import rclpy
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile
 from rclpy.serialization import deserialize_message, serialize_message
@@ -21,8 +17,10 @@ from rosgraph_msgs.msg import Clock
 from ems_msgs.msg import BatteryPlan, CommunityObservation, MetricsReport, ScenarioForecast
 
 from .bag import BagRecorder
+from .bag_data import battery_custom_data, recorded_run
 from .community import Community
 from .dataset import load_phase
+from .lockstep import LockStep, run_clock_owner
 from .plan_book import Plan, PlanBook
 
 # DESIGN.md section 3: reliable, keep-last; the latest forecast and plan transient-local.
@@ -49,19 +47,24 @@ def observation_msg(obs, stamp_ns: int) -> CommunityObservation:
     return m
 
 
-class CommunityNode(Node):
+class CommunityNode(Node, LockStep):
     def __init__(self):
         super().__init__("community")
         p = self.declare_parameters("", [
             ("phase", "3"), ("buildings", ""), ("start_step", 0), ("hours", 8760), ("v_o", 1),
             ("horizon", 24), ("plan_timeout_s", 30.0), ("bag_path", ""), ("timeseries_path", ""),
             ("expected_subscribers", 3), ("discovery_timeout_s", 30.0), ("metrics_drain_s", 60.0),
+            ("bag_split_mb", 0.0), ("bag_flush_s", 1.0), ("data_bag", ""),
         ])
         self.params = {x.name: x.value for x in p}
-        buildings = [b for b in str(self.params["buildings"]).split(",") if b.strip()] or None
-        data = load_phase(str(self.params["phase"]), buildings)
-        self.community = Community(data, int(self.params["start_step"]), int(self.params["hours"]),
-                                   price_horizon=int(self.params["horizon"]))
+        if self.params["data_bag"]:  # a replay: the recorded run's hours, simulated again
+            run = recorded_run(self.params["data_bag"])
+            data, start, hours = run.data, run.start_step, run.hours
+        else:
+            buildings = [b for b in str(self.params["buildings"]).split(",") if b.strip()] or None
+            data = load_phase(str(self.params["phase"]), buildings)
+            start, hours = int(self.params["start_step"]), int(self.params["hours"])
+        self.community = Community(data, start, hours, price_horizon=int(self.params["horizon"]))
         self.v_o = int(self.params["v_o"])
         if self.v_o < 1:
             raise ValueError(f"v_o: must be >= 1, got {self.v_o}")
@@ -69,12 +72,15 @@ class CommunityNode(Node):
         self.status = [""] * self.community.hours
         self.plan_replies: dict[int, str] = {}
         self.last_metrics_step = -1
-        self.cv = threading.Condition()
-        self.stop_requested = False
+        self.init_lockstep()
 
         self.clock_pub = self.create_publisher(Clock, "/clock", QoSProfile(depth=10))
         self.obs_pub = self.create_publisher(CommunityObservation, "/ems/observation", STREAM)
-        self.recorder = BagRecorder(self.params["bag_path"]) if self.params["bag_path"] else None
+        custom = {f"ems.{k}": self.params[k] for k in ("phase", "buildings", "v_o", "horizon", "data_bag")}
+        custom.update({"ems.start_step": start, "ems.hours": hours, "ems.batteries": battery_custom_data(data.batteries)})
+        self.recorder = BagRecorder(self.params["bag_path"], split_bytes=int(float(self.params["bag_split_mb"]) * 1e6),
+                                    flush_s=float(self.params["bag_flush_s"]), custom_data=custom) \
+            if self.params["bag_path"] else None
         self.create_subscription(BatteryPlan, "/ems/plan", self.on_plan, LATCHED, raw=True)
         if self.recorder:
             self.create_subscription(ScenarioForecast, "/ems/forecast",
@@ -126,16 +132,6 @@ class CommunityNode(Node):
             self.recorder.write("/clock", self.now_ns, serialize_message(clock))
             self.recorder.write("/ems/observation", self.now_ns, serialize_message(obs))
 
-    def wait_for(self, predicate, timeout_s: float) -> bool:
-        deadline = time.monotonic() + timeout_s
-        with self.cv:
-            while not predicate() and not self.stop_requested:
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return False
-                self.cv.wait(min(left, 0.5))
-            return predicate()
-
     def wait_for_graph(self) -> None:
         want = int(self.params["expected_subscribers"])
         deadline = time.monotonic() + float(self.params["discovery_timeout_s"])
@@ -186,36 +182,7 @@ class CommunityNode(Node):
 
 
 def main(args=None):
-    rclpy.init(args=args)
-    node = CommunityNode()
-    executor = SingleThreadedExecutor()
-    executor.add_node(node)
-    spinning = threading.Event()
-    spinning.set()
-
-    def spin():
-        while spinning.is_set() and rclpy.ok():
-            executor.spin_once(timeout_sec=0.05)
-
-    spinner = threading.Thread(target=spin, daemon=True)
-    spinner.start()
-
-    def stop(*_):
-        node.stop_requested = True
-        with node.cv:
-            node.cv.notify_all()
-
-    signal.signal(signal.SIGTERM, stop)
-    signal.signal(signal.SIGINT, stop)
-    try:
-        node.run()
-    finally:
-        spinning.clear()
-        spinner.join()
-        node.finish()
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown()
+    run_clock_owner(CommunityNode, args)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,73 @@
+"""A community's data read back from a bag: what a replay simulates instead of the CityLearn files.
+
+An observation published at the start of hour k carries hour k-1's load, solar and exogenous row
+and the tariff and carbon of hours k .. k+Hp-1, so a bag's observations hold every series a
+community needs for the hours they cover. The batteries come from the bag's custom data (the
+recorder of a run stores their specs) or, for a bag without it, from the first observation with
+CityLearn's default coefficients.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+
+import numpy as np
+
+from .bag import bag_custom_data, ems_typestore, read_bag
+from .dataset import EXOGENOUS_COLUMNS, BatterySpec, CommunityData, DatasetError
+
+
+@dataclasses.dataclass(frozen=True)
+class RecordedRun:
+    data: CommunityData  # arrays indexed by absolute hour, as a CityLearn phase's
+    start_step: int
+    hours: int
+    custom_data: dict
+
+
+def battery_custom_data(batteries) -> str:
+    return json.dumps([dataclasses.asdict(b) for b in batteries])
+
+
+def recorded_run(bag: str | pathlib.Path) -> RecordedRun:
+    bag = pathlib.Path(bag)
+    store = ems_typestore()
+    obs = [store.deserialize_cdr(m.data, m.msgtype) for m in read_bag(bag, ["/ems/observation"])]
+    if len(obs) < 2:
+        raise DatasetError(f"bag: {bag} has {len(obs)} observations; a replay needs at least 2")
+    ids = tuple(obs[0].building_ids)
+    names = tuple(obs[0].exogenous_names)
+    if names != EXOGENOUS_COLUMNS:
+        raise DatasetError(f"exogenous_names: the bag's {names[:3]}... are not the simulator's columns")
+    start, end = int(obs[0].step) - 1, int(obs[-1].step)
+    steps = [int(o.step) for o in obs]
+    if steps != list(range(start + 1, end + 1)):
+        missing = sorted(set(range(start + 1, end + 1)) - set(steps))
+        raise DatasetError(f"bag: observations of hours {missing[:5]}... are missing (repair or trim the bag)")
+    hp = int(obs[-1].price_horizon)
+    n, b = end + hp, len(ids)
+    load, solar = np.full((n, b), np.nan), np.full((n, b), np.nan)
+    price, carbon = np.full(n, np.nan), np.full(n, np.nan)
+    exogenous = np.full((n, len(names)), np.nan)
+    for o in obs:
+        k = int(o.step)
+        load[k - 1], solar[k - 1], exogenous[k - 1] = o.non_shiftable_load_kwh, o.solar_generation_kwh, o.exogenous_values
+        price[k - 1], carbon[k - 1] = o.previous_price_per_kwh, o.previous_carbon_kg_per_kwh
+        price[k:k + len(o.price_per_kwh)] = o.price_per_kwh
+        carbon[k:k + len(o.carbon_kg_per_kwh)] = o.carbon_kg_per_kwh
+    custom = bag_custom_data(bag)
+    if "ems.batteries" in custom:
+        batteries = tuple(BatterySpec(**spec) for spec in json.loads(custom["ems.batteries"]))
+    else:
+        first = obs[0]
+        batteries = tuple(BatterySpec(float(first.capacity_kwh[i]), float(first.nominal_power_kw[i]),
+                                      float(first.efficiency[i]), 1e-5, 0.0) for i in range(b))
+    if len(batteries) != b:
+        raise DatasetError(f"ems.batteries: {len(batteries)} specs for {b} buildings")
+    phase = custom.get("ems.phase", "bag")
+    # hours before the run are never read by a community starting at `start`; zeros keep them finite
+    for a in (load, solar, exogenous, price, carbon):
+        a[:start] = 0.0
+    data = CommunityData(phase, ids, load, solar, price, carbon, exogenous, batteries)
+    return RecordedRun(data, start, end - start, custom)

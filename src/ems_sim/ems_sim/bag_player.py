@@ -1,0 +1,147 @@
+"""The bag player node: republishes a bag's topics into a live graph on sim time, lock-stepped.
+
+Hour by hour it publishes the bag's /clock and the chosen topics (default: the observations),
+exactly as recorded, and waits for the nodes it feeds before the next hour: ``wait_for`` =
+``forecast`` waits until a forecast covers the hour (a forecaster), ``plan`` until the plan of
+each hour the recorded run re-planned (an optimiser). ``rate`` > 0 paces it at that many
+simulated hours per wall second at most (0: full speed). It records what it publishes and what
+the live nodes answer to ``bag_path``.
+"""
+from __future__ import annotations
+
+import time
+
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile
+from rclpy.serialization import deserialize_message
+from rosgraph_msgs.msg import Clock
+
+from ems_msgs.msg import BatteryPlan, CommunityObservation, MetricsReport, ScenarioForecast
+
+from .bag import SIM_TOPICS, BagRecorder, bag_custom_data, read_bag
+from .lockstep import LockStep, run_clock_owner
+
+STREAM = QoSProfile(depth=100)
+LATCHED = QoSProfile(depth=100, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+HOUR_NS = 3_600_000_000_000
+MSG_TYPES = {"/clock": Clock, "/ems/observation": CommunityObservation, "/ems/forecast": ScenarioForecast,
+             "/ems/plan": BatteryPlan, "/ems/metrics": MetricsReport}
+WAIT_FOR = ("forecast", "plan", "none")
+
+
+class BagPlayerNode(Node, LockStep):
+    def __init__(self):
+        super().__init__("bag_player")
+        p = self.declare_parameters("", [
+            ("bag", ""), ("topics", "/ems/observation"), ("wait_for", "forecast"), ("timeout_s", 30.0),
+            ("rate", 0.0), ("bag_path", ""), ("expected_subscribers", 1), ("discovery_timeout_s", 30.0),
+            ("metrics_drain_s", 30.0),
+        ])
+        self.params = {x.name: x.value for x in p}
+        topics = [t.strip() for t in str(self.params["topics"]).split(",") if t.strip()]
+        unknown = [t for t in topics if t not in MSG_TYPES or t == "/clock"]
+        if unknown:
+            raise ValueError(f"topics: cannot replay {unknown}; choose from {', '.join(list(MSG_TYPES)[1:])}")
+        if self.params["wait_for"] not in WAIT_FOR:
+            raise ValueError(f"wait_for: expected one of {WAIT_FOR}, got {self.params['wait_for']!r}")
+        bag = str(self.params["bag"])
+        self.hours = self._read(bag, topics)
+        self.replan_steps = {int(deserialize_message(m.data, BatteryPlan).origin_step)
+                             for m in read_bag(bag, ["/ems/plan"])}
+        self.pubs = {t: self.create_publisher(MSG_TYPES[t], t, LATCHED if t in ("/ems/forecast", "/ems/plan") else STREAM)
+                     for t in topics}
+        self.clock_pub = self.create_publisher(Clock, "/clock", QoSProfile(depth=10))
+        self.recorder = BagRecorder(self.params["bag_path"], SIM_TOPICS, custom_data={
+            **bag_custom_data(bag), "ems.replayed_from": bag}) if self.params["bag_path"] else None
+        self.init_lockstep()
+        self.covered_until = -1  # next_origin_step of the newest forecast heard
+        self.plans_heard: set[int] = set()
+        self.last_metrics_step = -1
+        self.now_ns = 0
+        listen = {"/ems/forecast": self.on_forecast, "/ems/plan": self.on_plan, "/ems/metrics": self.on_metrics}
+        for topic, callback in listen.items():
+            if topic not in topics:
+                self.create_subscription(MSG_TYPES[topic], topic, callback,
+                                         STREAM if topic == "/ems/metrics" else LATCHED, raw=True)
+
+    @staticmethod
+    def _read(bag: str, topics: list[str]) -> list[tuple[int, list]]:
+        """[(hour, [(topic, cdr), ...])] in recorded order; the clock of each hour first."""
+        by_hour: dict[int, list] = {}
+        for m in read_bag(bag, ["/clock", *topics]):
+            by_hour.setdefault(m.log_time_ns // HOUR_NS, []).append((m.topic, m.data))
+        if not by_hour:
+            raise ValueError(f"bag: {bag} has none of {topics}")
+        return sorted(by_hour.items())
+
+    def record(self, topic: str, raw: bytes) -> None:
+        if self.recorder and not self.recorder.closed:
+            try:
+                self.recorder.write(topic, self.now_ns, raw)
+            except ValueError:
+                pass
+
+    def on_forecast(self, raw: bytes) -> None:
+        self.record("/ems/forecast", raw)
+        msg = deserialize_message(raw, ScenarioForecast)
+        with self.cv:
+            self.covered_until = max(self.covered_until, int(msg.next_origin_step))
+            self.cv.notify_all()
+
+    def on_plan(self, raw: bytes) -> None:
+        self.record("/ems/plan", raw)
+        with self.cv:
+            self.plans_heard.add(int(deserialize_message(raw, BatteryPlan).origin_step))
+            self.cv.notify_all()
+
+    def on_metrics(self, raw: bytes) -> None:
+        self.record("/ems/metrics", raw)
+        with self.cv:
+            self.last_metrics_step = int(deserialize_message(raw, MetricsReport).step)
+            self.cv.notify_all()
+
+    def run(self) -> None:
+        want = int(self.params["expected_subscribers"])
+        deadline = time.monotonic() + float(self.params["discovery_timeout_s"])
+        first = next(iter(self.pubs.values()))
+        while first.get_subscription_count() < want and time.monotonic() < deadline and not self.stop_requested:
+            time.sleep(0.05)
+        timeout, rate = float(self.params["timeout_s"]), float(self.params["rate"])
+        last_step = None
+        for hour, messages in self.hours:
+            if self.stop_requested:
+                break
+            t0 = time.monotonic()
+            self.now_ns = hour * HOUR_NS
+            step = None
+            for topic, raw in messages:
+                (self.clock_pub if topic == "/clock" else self.pubs[topic]).publish(raw)  # CDR as recorded
+                if topic == "/ems/observation":
+                    obs = deserialize_message(raw, CommunityObservation)
+                    step = None if obs.done else int(obs.step)
+                    last_step = int(obs.step)
+                self.record(topic, raw)
+            if step is not None:
+                ok = True
+                if self.params["wait_for"] == "forecast":
+                    ok = self.wait_for(lambda: self.covered_until > step, timeout)
+                elif self.params["wait_for"] == "plan" and step in self.replan_steps:
+                    ok = self.wait_for(lambda: step in self.plans_heard, timeout)
+                if not ok:
+                    self.get_logger().warning(f"hour {step}: no {self.params['wait_for']} within {timeout} s")
+            if rate > 0:
+                time.sleep(max(0.0, 1.0 / rate - (time.monotonic() - t0)))
+        if last_step is not None and self.recorder:
+            self.wait_for(lambda: self.last_metrics_step >= last_step, float(self.params["metrics_drain_s"]))
+
+    def finish(self) -> None:
+        if self.recorder:
+            self.recorder.close()
+
+
+def main(args=None):
+    run_clock_owner(BagPlayerNode, args)
+
+
+if __name__ == "__main__":
+    main()
