@@ -112,7 +112,7 @@ def test_bad_plans_are_rejected_and_the_run_goes_on(tmp_path, monkeypatch):
     from ems_bringup.config import load_config
     from ems_bringup.graph import NODES, graph_env, run_graph_processes, write_node_params
     from ems_msgs.msg import BatteryPlan, CommunityObservation
-    from ems_sim.community_node import LATCHED, STREAM
+    from ems_sim.topics import LATCHED, STREAM
 
     env = graph_env()
     monkeypatch.setenv("ROS_DOMAIN_ID", env["ROS_DOMAIN_ID"])

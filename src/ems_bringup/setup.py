@@ -16,5 +16,6 @@ setup(
     zip_safe=True,
     description="The ems command, params YAML and launch file of the EMS graph.",
     license="Apache-2.0",
-    entry_points={"console_scripts": ['ems = ems_bringup.cli:main']},
+    entry_points={"console_scripts": ['ems = ems_bringup.cli:main',
+                                    'live_view_node = ems_bringup.live_view_node:main']},
 )

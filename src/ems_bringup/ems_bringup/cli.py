@@ -27,7 +27,13 @@ def _run(args) -> int:
         result = write_outputs(out, cfg, res["timeseries"], res["metrics"], res["timings"], "inproc", res["forecasts"],
                                res["points"])
     else:
-        result = _graph_run(cfg, out, args.quiet)
+        from .graph import NODES
+
+        nodes, extra = NODES, {"rate": args.rate}
+        if args.live:
+            nodes = (*NODES[:-1], ("ems_bringup", "live_view_node"), NODES[-1])
+            extra.update(live_port=args.live, live_host=args.live_host)
+        result = _graph_run(cfg, out, args.quiet, nodes, extra)
     k = result["kpis"]
     print(json.dumps({"score": k["score"], "cost": k["cost"], "carbon": k["carbon"], "grid": k["grid"],
                       "mae": result["forecast"]["effective"].get("mae"),
@@ -225,6 +231,9 @@ def main(argv=None) -> int:
     run.add_argument("--mode", choices=("graph", "inproc"), default="graph")
     run.add_argument("--out", required=True)
     run.add_argument("--quiet", action="store_true", help="no progress bars")
+    run.add_argument("--live", type=int, metavar="PORT", help="graph mode: serve the topics to Foxglove on ws://HOST:PORT")
+    run.add_argument("--live-host", default="127.0.0.1", help="address the live view listens on (0.0.0.0: all)")
+    run.add_argument("--rate", type=float, default=0.0, help="graph mode: at most this many simulated hours per second")
     run.set_defaults(func=_run)
     sweep = sub.add_parser("sweep", help="run the cross product of --grid values (in-process cells on Dask)")
     sweep.add_argument("--config", help="params YAML (default: ems_bringup's config/params.yaml)")

@@ -12,20 +12,17 @@ from __future__ import annotations
 import time
 
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, QoSProfile
+from rclpy.qos import QoSProfile
 from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock
 
 from ems_msgs.msg import BatteryPlan, CommunityObservation, MetricsReport, ScenarioForecast
 
 from .bag import SIM_TOPICS, BagRecorder, bag_custom_data, read_bag
-from .lockstep import LockStep, run_clock_owner
+from .lockstep import LockStep, pace, run_clock_owner
+from .topics import MSG_TYPES, qos_of
 
-STREAM = QoSProfile(depth=100)
-LATCHED = QoSProfile(depth=100, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 HOUR_NS = 3_600_000_000_000
-MSG_TYPES = {"/clock": Clock, "/ems/observation": CommunityObservation, "/ems/forecast": ScenarioForecast,
-             "/ems/plan": BatteryPlan, "/ems/metrics": MetricsReport}
 WAIT_FOR = ("forecast", "plan", "none")
 
 
@@ -48,8 +45,7 @@ class BagPlayerNode(Node, LockStep):
         self.hours = self._read(bag, topics)
         self.replan_steps = {int(deserialize_message(m.data, BatteryPlan).origin_step)
                              for m in read_bag(bag, ["/ems/plan"])}
-        self.pubs = {t: self.create_publisher(MSG_TYPES[t], t, LATCHED if t in ("/ems/forecast", "/ems/plan") else STREAM)
-                     for t in topics}
+        self.pubs = {t: self.create_publisher(MSG_TYPES[t], t, qos_of(t)) for t in topics}
         self.clock_pub = self.create_publisher(Clock, "/clock", QoSProfile(depth=10))
         self.recorder = BagRecorder(self.params["bag_path"], SIM_TOPICS, custom_data={
             **bag_custom_data(bag), "ems.replayed_from": bag}) if self.params["bag_path"] else None
@@ -61,8 +57,7 @@ class BagPlayerNode(Node, LockStep):
         listen = {"/ems/forecast": self.on_forecast, "/ems/plan": self.on_plan, "/ems/metrics": self.on_metrics}
         for topic, callback in listen.items():
             if topic not in topics:
-                self.create_subscription(MSG_TYPES[topic], topic, callback,
-                                         STREAM if topic == "/ems/metrics" else LATCHED, raw=True)
+                self.create_subscription(MSG_TYPES[topic], topic, callback, qos_of(topic), raw=True)
 
     @staticmethod
     def _read(bag: str, topics: list[str]) -> list[tuple[int, list]]:
@@ -129,8 +124,7 @@ class BagPlayerNode(Node, LockStep):
                     ok = self.wait_for(lambda: step in self.plans_heard, timeout)
                 if not ok:
                     self.get_logger().warning(f"hour {step}: no {self.params['wait_for']} within {timeout} s")
-            if rate > 0:
-                time.sleep(max(0.0, 1.0 / rate - (time.monotonic() - t0)))
+            pace(t0, rate)
         if last_step is not None and self.recorder:
             self.wait_for(lambda: self.last_metrics_step >= last_step, float(self.params["metrics_drain_s"]))
 

@@ -2,7 +2,9 @@
 
 Lock-step (DESIGN.md section 4): at each re-plan hour it waits for the plan with that origin (up to
 ``plan_timeout_s`` of wall time), then applies the plan book's energy, falling back to the previous
-plan or 0 kWh and recording why. Every /ems topic and /clock goes to an MCAP bag.
+plan or 0 kWh and recording why. Every /ems topic and /clock goes to an MCAP bag. ``rate`` > 0
+holds each hour to at least 1/rate s (to watch a run live); ``data_bag`` simulates a recorded
+run's hours instead of a CityLearn phase (ems replay).
 """
 from __future__ import annotations
 
@@ -10,7 +12,7 @@ import time
 
 import numpy as np
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, QoSProfile
+from rclpy.qos import QoSProfile
 from rclpy.serialization import deserialize_message, serialize_message
 from rosgraph_msgs.msg import Clock
 
@@ -20,12 +22,10 @@ from .bag import BagRecorder
 from .bag_data import battery_custom_data, recorded_run
 from .community import Community
 from .dataset import load_phase
-from .lockstep import LockStep, run_clock_owner
+from .lockstep import LockStep, pace, run_clock_owner
 from .plan_book import Plan, PlanBook
+from .topics import LATCHED, STREAM
 
-# DESIGN.md section 3: reliable, keep-last; the latest forecast and plan transient-local.
-STREAM = QoSProfile(depth=100)
-LATCHED = QoSProfile(depth=100, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 HOUR_NS = 3_600_000_000_000
 
@@ -54,7 +54,7 @@ class CommunityNode(Node, LockStep):
             ("phase", "3"), ("buildings", ""), ("start_step", 0), ("hours", 8760), ("v_o", 1),
             ("horizon", 24), ("plan_timeout_s", 30.0), ("bag_path", ""), ("timeseries_path", ""),
             ("expected_subscribers", 3), ("discovery_timeout_s", 30.0), ("metrics_drain_s", 60.0),
-            ("bag_split_mb", 0.0), ("bag_flush_s", 1.0), ("data_bag", ""),
+            ("bag_split_mb", 0.0), ("bag_flush_s", 1.0), ("data_bag", ""), ("rate", 0.0),
         ])
         self.params = {x.name: x.value for x in p}
         if self.params["data_bag"]:  # a replay: the recorded run's hours, simulated again
@@ -144,10 +144,11 @@ class CommunityNode(Node, LockStep):
     def run(self) -> None:
         com = self.community
         self.wait_for_graph()
-        timeout = float(self.params["plan_timeout_s"])
+        timeout, rate = float(self.params["plan_timeout_s"]), float(self.params["rate"])
         for step in range(com.start, com.end):
             if self.stop_requested:
                 break
+            started = time.monotonic()
             why = "first hour: no battery energy"
             energy = np.zeros(com.n_buildings)
             if step > com.start:
@@ -165,6 +166,7 @@ class CommunityNode(Node, LockStep):
                     self.get_logger().warning(f"hour {step}: {why}")
             com.apply(step, energy)
             self.status[step - com.start] = why
+            pace(started, rate)
         if com.finished:
             self.publish_hour(com.end)
             self.wait_for(lambda: self.last_metrics_step >= com.end,

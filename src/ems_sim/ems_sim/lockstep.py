@@ -33,6 +33,12 @@ class LockStep:
             return predicate()
 
 
+def pace(hour_started: float, rate: float) -> None:
+    """Hold an hour until 1/rate s of wall time have passed since it started (rate 0: no pacing)."""
+    if rate > 0:
+        time.sleep(max(0.0, 1.0 / rate - (time.monotonic() - hour_started)))
+
+
 def run_clock_owner(node_class, args=None) -> None:
     """init, spin callbacks in a thread, run the node's hours, finish (close its bag), shut down."""
     rclpy.init(args=args)

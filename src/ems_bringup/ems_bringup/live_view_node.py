@@ -1,0 +1,55 @@
+"""The live view node: every /ems topic and /clock, as they happen, on a Foxglove WebSocket server.
+
+Open Foxglove (app or browser), "Open connection" → ws://HOST:PORT, and the run's observations,
+forecasts, plans and metrics appear with their ROS 2 schemas (ros2msg, CDR), stamped in sim time.
+The node forwards the CDR bytes it receives (raw subscriptions): no decoding, no copies beyond one.
+"""
+from __future__ import annotations
+
+import foxglove
+import rclpy
+from rclpy.node import Node
+
+from ems_sim.bag import EMS_TOPICS, SIM_TOPICS, ems_typestore
+from ems_sim.topics import MSG_TYPES, qos_of
+
+
+class LiveViewNode(Node):
+    def __init__(self):
+        super().__init__("live_view")
+        p = self.declare_parameters("", [("live_host", "127.0.0.1"), ("live_port", 8765)])
+        params = {x.name: x.value for x in p}
+        store = ems_typestore()
+        self.server = foxglove.start_server(name="ems", host=str(params["live_host"]), port=int(params["live_port"]))
+        self.channels = {}
+        for topic in SIM_TOPICS:
+            msgtype = EMS_TOPICS[topic][0]
+            schema = foxglove.Schema(name=msgtype, encoding="ros2msg",
+                                     data=store.generate_msgdef(msgtype, ros_version=2)[0].encode())
+            self.channels[topic] = foxglove.Channel(topic, message_encoding="cdr", schema=schema)
+            self.create_subscription(MSG_TYPES[topic], topic, lambda raw, t=topic: self.forward(t, raw),
+                                     qos_of(topic), raw=True)
+        self.get_logger().info(f"Foxglove live view on ws://{params['live_host']}:{self.server.port}")
+
+    def forward(self, topic: str, raw: bytes) -> None:
+        self.channels[topic].log(bytes(raw), log_time=self.get_clock().now().nanoseconds)
+
+    def destroy_node(self):
+        self.server.stop()
+        super().destroy_node()
+
+
+def main(args=None):
+    rclpy.init(args=args)
+    node = LiveViewNode()
+    try:
+        rclpy.spin(node)
+    except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    main()
