@@ -9,6 +9,13 @@ if ! ldconfig -p 2>/dev/null | grep -q libgomp.so.1; then
   echo "setup: installing libgomp1 (LightGBM needs it)"
   apt-get update -qq && apt-get install -y -qq libgomp1
 fi
+missing=()
+command -v ip >/dev/null 2>&1 || missing+=(iproute2)      # multi-host tests (network namespaces)
+command -v openssl >/dev/null 2>&1 || missing+=(openssl)  # the DDS Security finding's keystore
+if [ ${#missing[@]} -gt 0 ]; then
+  echo "setup: installing ${missing[*]}"
+  apt-get update -qq && apt-get install -y -qq "${missing[@]}"
+fi
 
 if [ ! -x .venv/bin/python ]; then
   echo "setup: creating .venv"

@@ -190,6 +190,20 @@ def test_forecast_origin_must_follow_the_last_observation(model, test_data):
         OnlineForecaster(model).forecast(0, N_LEADS)
 
 
+def test_a_gap_in_the_hours_starts_afresh_and_a_repeat_is_refused(model, test_data):
+    """A gateway restarted on wall-clock time skips hours: the forecaster starts a cold history at
+    the next hour (as a fresh forecaster would), instead of refusing every later observation."""
+    load, solar, exog = test_data
+    gapped, fresh = OnlineForecaster(model), OnlineForecaster(model)
+    for k in (10, 11, 12, 20, 21):
+        gapped.observe(k, load[k], solar[k], exog[k])
+    for k in (20, 21):
+        fresh.observe(k, load[k], solar[k], exog[k])
+    np.testing.assert_array_equal(gapped.forecast(22, N_LEADS), fresh.forecast(22, N_LEADS))
+    with pytest.raises(ValueError, match="consecutive"):
+        gapped.observe(21, load[21], solar[21], exog[21])
+
+
 def test_cold_start_forecasts_from_the_first_observation(model, test_data):
     for hours in (1, 5, 30, WINDOW - 1):
         forecast = _run_online(model, test_data, hours).forecast(hours, N_LEADS)

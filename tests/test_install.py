@@ -8,7 +8,9 @@ import pytest
 from ament_index_python.packages import get_package_prefix, get_package_share_directory
 
 EXECUTABLES = [("ems_sim", "community_node"), ("ems_forecaster", "forecaster_node"),
-               ("ems_optimizer", "optimizer_node"), ("ems_metrics", "metrics_node"), ("ems_bringup", "ems")]
+               ("ems_optimizer", "optimizer_node"), ("ems_metrics", "metrics_node"), ("ems_bringup", "ems"),
+               ("ems_bringup", "live_view_node"), ("ems_sim", "bag_player"), ("ems_gateway", "gateway_node"),
+               ("ems_gateway", "sim_device")]
 
 
 @pytest.mark.parametrize("package,name", EXECUTABLES)
@@ -20,7 +22,8 @@ def test_executables_where_ros2_run_looks(package, name):
 def test_ems_msgs_interfaces_are_registered():
     share = pathlib.Path(get_package_share_directory("ems_msgs"))
     assert {p.name for p in (share / "msg").glob("*.msg")} >= {
-        "CommunityObservation.msg", "ScenarioForecast.msg", "BatteryPlan.msg", "MetricsReport.msg"}
+        "CommunityObservation.msg", "ScenarioForecast.msg", "BatteryPlan.msg", "MetricsReport.msg",
+        "GatewayEvent.msg"}
 
 
 def test_params_and_launch_file_are_installed():

@@ -131,3 +131,36 @@ def test_community_killed_with_sigkill_keeps_the_bag_up_to_the_kill(tmp_path, sm
         assert sum(1 for c, _, _ in reader.messages() if c.topic == "/ems/observation") == len(steps)
     res = json.loads(ems("metrics", str(out / "bag"), "--out", str(tmp_path / "m")).stdout)
     assert res["days"] >= 2 and res["score"] > 0
+
+
+def test_both_readers_decode_every_message_as_published(recorded):
+    """rosbags (raw CDR -> rclpy) and mcap + mcap-ros2-support (from the schemas in the file) agree on
+    every message, and the observations are what the community simulated (timeseries.csv)."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    from rclpy.serialization import deserialize_message
+    from rosbags.rosbag2 import Reader
+
+    from ems_sim.topics import MSG_TYPES
+
+    with Reader(recorded / "bag") as reader:
+        via_rosbags = [(c.topic, deserialize_message(raw, MSG_TYPES[c.topic])) for c, _, raw in reader.messages()]
+    via_mcap = []
+    for file in sorted((recorded / "bag").glob("*.mcap")):
+        with open(file, "rb") as f:
+            via_mcap += [(ch.topic, m) for _, ch, _, m in make_reader(f, decoder_factories=[DecoderFactory()])
+                         .iter_decoded_messages(log_time_order=False)]
+    assert len(via_rosbags) == len(via_mcap) == 5 * HOURS - 2  # no plan or forecast at the last hour
+    fields = {"/ems/observation": ("step", "soc_kwh", "net_consumption_kwh", "exogenous_values"),
+              "/ems/plan": ("origin_step", "energy_kwh", "objective", "status"),
+              "/ems/forecast": ("origin_step", "point", "weights"), "/ems/metrics": ("step", "names", "values"),
+              "/clock": ()}
+    for (t1, a), (t2, b) in zip(via_rosbags, via_mcap):
+        assert t1 == t2
+        for field in fields[t1]:
+            assert list(np.atleast_1d(getattr(a, field))) == list(np.atleast_1d(getattr(b, field))), (t1, field)
+    ts = pd.read_csv(recorded / "timeseries.csv")
+    soc = {int(m.step): list(m.soc_kwh) for t, m in via_rosbags if t == "/ems/observation"}
+    for step, group in ts.groupby("step"):
+        if step + 1 in soc:
+            np.testing.assert_array_equal(group.soc_kwh.to_numpy(), soc[step + 1])

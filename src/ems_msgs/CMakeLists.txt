@@ -10,6 +10,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/ScenarioForecast.msg"
   "msg/BatteryPlan.msg"
   "msg/MetricsReport.msg"
+  "msg/GatewayEvent.msg"
   DEPENDENCIES builtin_interfaces
 )
 

@@ -37,6 +37,10 @@ class OnlineForecaster:
         self._current: tuple[int, np.ndarray] | None = None  # (origin, forecast [B, n_leads]) of the next origin
 
     def observe(self, step: int, load_b, solar_b, exog_row) -> None:
+        """A step past a gap (a gateway restarted on wall-clock time) starts the history afresh, a
+        cold start; a repeated or earlier step is refused by the history."""
+        if self.history is not None and self.history.last_step is not None and int(step) > self.history.last_step + 1:
+            self.history, self._observed, self._blends, self._current = None, 0, {}, None
         if self.history is None:
             n_buildings = len(np.atleast_1d(load_b))
             self.history = History(n_buildings, self.model.exogenous_names, max(WINDOW, self.model.n_leads))
