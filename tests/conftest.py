@@ -8,8 +8,10 @@ for pkg in sorted((ROOT / "src").iterdir()):
         sys.path.insert(0, str(pkg))
 
 
+import contextlib  # noqa: E402
 import os  # noqa: E402
 import subprocess  # noqa: E402
+import threading  # noqa: E402
 
 import pytest  # noqa: E402
 
@@ -36,3 +38,27 @@ def small_model(tmp_path_factory):
     path = tmp_path_factory.mktemp("model") / "small.pkl"
     model.save(path)
     return path
+
+
+@contextlib.contextmanager
+def spinning_node(name: str):
+    """A node of this test process in its own rclpy context, spun in a thread (a rogue peer)."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+
+    context = rclpy.context.Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node(name, context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    stop = threading.Event()
+    spinner = threading.Thread(target=lambda: [executor.spin_once(0.05) for _ in iter(stop.is_set, True)])
+    spinner.start()
+    try:
+        yield node
+    finally:
+        stop.set()
+        spinner.join()
+        executor.shutdown()
+        node.destroy_node()
+        context.try_shutdown()

@@ -1,7 +1,6 @@
 """The closed loop through real node processes and DDS: equal to in-process, robust to bad input."""
 import json
 import os
-import threading
 import time
 
 import numpy as np
@@ -10,7 +9,7 @@ import pytest
 import yaml
 from rosbags.rosbag2 import Reader
 
-from conftest import ems
+from conftest import ems, spinning_node
 
 pytestmark = pytest.mark.graph
 
@@ -106,9 +105,6 @@ def test_bad_plans_are_rejected_and_the_run_goes_on(tmp_path, monkeypatch):
     """A rogue optimiser sends plans of the wrong length, with NaN, or reporting a failed solve:
     each is rejected by name, the community falls back to 0 kWh at once (no timeout), and the bag
     keeps every hour."""
-    import rclpy
-    from rclpy.executors import SingleThreadedExecutor
-
     from ems_bringup.config import load_config
     from ems_bringup.graph import NODES, graph_env, run_graph_processes, write_node_params
     from ems_msgs.msg import BatteryPlan, CommunityObservation
@@ -120,11 +116,6 @@ def test_bad_plans_are_rejected_and_the_run_goes_on(tmp_path, monkeypatch):
     bag = tmp_path / "bag"
     params = write_node_params(tmp_path, {**cfg, "bag_path": str(bag), "timeseries_path": str(tmp_path / "ts.csv")})
 
-    context = rclpy.context.Context()
-    rclpy.init(context=context)
-    node = rclpy.create_node("rogue_optimizer", context=context)
-    pub = node.create_publisher(BatteryPlan, "/ems/plan", LATCHED)
-
     def on_obs(msg):
         if msg.done:
             return
@@ -134,23 +125,13 @@ def test_bad_plans_are_rejected_and_the_run_goes_on(tmp_path, monkeypatch):
         pub.publish(BatteryPlan(origin_step=msg.step, horizon=24, commit_steps=1, status=status,
                                 building_ids=list(msg.building_ids), energy_kwh=energy))
 
-    node.create_subscription(CommunityObservation, "/ems/observation", on_obs, STREAM)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(node)
-    stop = threading.Event()
-    spinner = threading.Thread(target=lambda: [executor.spin_once(0.05) for _ in iter(stop.is_set, True)])
-    spinner.start()
-    try:
+    with spinning_node("rogue_optimizer") as node:
+        pub = node.create_publisher(BatteryPlan, "/ems/plan", LATCHED)
+        node.create_subscription(CommunityObservation, "/ems/observation", on_obs, STREAM)
         t0 = time.monotonic()
         run_graph_processes(params, tmp_path / "logs", 6, 300, progress=False, env=env,
                             nodes=[n for n in NODES if n[1] != "optimizer_node"])
         assert time.monotonic() - t0 < 20.0  # no hour waited for the 20 s timeout
-    finally:
-        stop.set()
-        spinner.join()
-        executor.shutdown()
-        node.destroy_node()
-        context.try_shutdown()
 
     ts = pd.read_csv(tmp_path / "ts.csv")
     controlled = ts[ts.step > 300]

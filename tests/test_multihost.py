@@ -179,3 +179,54 @@ def test_cut_link_means_no_plan(tmp_path, site):
     assert res["bag"]["counts"].get("/ems/plan", 0) == 0 and res["bag"]["counts"].get("/ems/metrics", 0) == 0
     log = (tmp_path / "cut" / "logs" / "community_node.log").read_text()
     assert "starting with 0 of 3 observation subscribers" in log
+
+
+def test_link_to_the_planner_cut_for_ten_hours_then_restored(tmp_path, site):
+    """The planner host (forecaster + optimiser) is cut off for ten simulated hours mid-run: the
+    community applies its fallback meanwhile and goes on, every hour stays in the bag, and once the
+    link is back the plans resume (reliable delivery hands the planner the hours it missed)."""
+    from ems_sim.bag import ems_typestore, read_bag
+
+    cfg = {"forecast": "perfect", "start_step": 700, "hours": 80, "plan_timeout_s": 0.5}
+    out = tmp_path / "partition"
+    store = ems_typestore()
+    steps_seen, marks = [], {}
+
+    def hours_recorded() -> int:
+        bag = out / "bag"
+        return sum(1 for _ in read_bag(bag, ["/ems/observation"])) if bag.exists() else 0
+
+    def partition(done: threading.Event) -> None:
+        while not done.wait(0.05):
+            n = hours_recorded()
+            if "cut" not in marks and n >= 25:
+                site.cut("planner")
+                marks["cut"] = n
+            elif "cut" in marks and "restored" not in marks and n >= marks["cut"] + 10:
+                site.restore("planner")
+                marks["restored"] = n
+
+    done = threading.Event()
+    cutter = threading.Thread(target=partition, args=(done,))
+    cutter.start()
+    try:
+        res = run_graph(out, cfg, env=site.ros_env(), wrap={node: site.prefix(host) for node, host in PLACEMENT.items()},
+                        node_only={"rate": 10.0, "bag_flush_s": 0.05})
+    finally:
+        done.set()
+        cutter.join()
+        if site.link_up("planner") is False:
+            site.restore("planner")
+    undisturbed = run_graph(tmp_path / "undisturbed", cfg, env=site.ros_env(),
+                            wrap={node: site.prefix(host) for node, host in PLACEMENT.items()})
+    assert "cut" in marks and "restored" in marks, marks
+    obs = [store.deserialize_cdr(m.data, m.msgtype) for m in read_bag(out / "bag", ["/ems/observation"])]
+    steps_seen = [int(o.step) for o in obs]
+    assert steps_seen == list(range(701, 781))  # no hour lost from the record
+    status = res["ts"].groupby("step").plan_status.first()
+    fallback = status[status.str.startswith("fallback")]
+    print(f"\npartition {marks}: {len(fallback)} hours under fallback; score {res['kpis']['score']:.5f} "
+          f"vs undisturbed {undisturbed['kpis']['score']:.5f}")
+    assert 6 <= len(fallback) <= 16, fallback
+    assert (status.iloc[-20:] == "plan").all(), status.iloc[-20:]
+    assert abs(res["kpis"]["score"] - undisturbed["kpis"]["score"]) < 0.05

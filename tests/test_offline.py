@@ -101,11 +101,12 @@ def test_open_loop_replay_into_another_forecaster(recorded, tmp_path, small_mode
 
 
 def test_community_killed_with_sigkill_keeps_the_bag_up_to_the_kill(tmp_path, small_model):
-    """A long run's community process is killed mid-run: the bag reads up to its last flush (at most
-    ~1 s of hours lost), `ems repair` makes it a complete bag, `ems metrics` reads it."""
+    """A run's community process (the bag writer) is killed mid-run: its bag still holds every hour up
+    to its last flush (at most ~1 s of hours lost), `ems run` resumes from it into bag_1, and
+    `ems repair` and `ems metrics` read it."""
     out = tmp_path / "run"
-    proc = subprocess.Popen([sys.executable, "-m", "ems_bringup.cli", "run", "--out", str(out),
-                             "--set", "start_step=100", "--set", "hours=5000", "--set", f"model_path={small_model}"],
+    proc = subprocess.Popen([sys.executable, "-m", "ems_bringup.cli", "run", "--out", str(out), "--quiet",
+                             "--set", "start_step=100", "--set", "hours=1500", "--set", f"model_path={small_model}"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=dict(os.environ))
     deadline = time.monotonic() + 180
     while time.monotonic() < deadline and proc.poll() is None:  # a few hundred hours in
@@ -113,24 +114,26 @@ def test_community_killed_with_sigkill_keeps_the_bag_up_to_the_kill(tmp_path, sm
         if (out / "bag").exists() and sum(1 for _ in read_bag(out / "bag", ["/ems/observation"])) >= 200:
             break
     pids = subprocess.run(["pgrep", "-f", f"community_node.*{out}"], capture_output=True, text=True).stdout.split()
-    assert pids, "community_node not found"
-    for pid in pids:
-        os.kill(int(pid), signal.SIGKILL)
-    _, err = proc.communicate(timeout=120)
-    assert proc.returncode != 0 and "community_node exited with code -9" in err
-    # the progress bar follows /clock: the last hour it saw is where the community got to
-    seen = [int(n) for n in re.findall(r"(\d+)/5000 ", err)]
-    speed = [float(x) for x in re.findall(r"([\d.]+)h/s", err)]
+    assert len(pids) == 1, "community_node not found"
+    killed_at = time.monotonic()
+    os.kill(int(pids[0]), signal.SIGKILL)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0 and "community_node exited with code -9" in err, err
+    kpis = json.loads((out / "kpis.json").read_text())
+    (restart,) = kpis["timings"]["restarts"]
     store = ems_typestore()
     steps = [int(store.deserialize_cdr(m.data, m.msgtype).step) for m in read_bag(out / "bag", ["/ems/observation"])]
-    assert len(steps) > 50 and steps == list(range(101, 101 + len(steps)))
-    lost = max(seen) - len(steps)
-    assert lost <= 2.0 * max(speed) + 5, (max(seen), len(steps), max(speed))  # flush_s = 1: ~1 s of hours
-    ems("repair", str(out / "bag"))
+    assert len(steps) >= 200 and steps == list(range(101, 101 + len(steps)))
+    # /clock had reached restart["hour"] when the kill was seen: the hours after the last flush are lost
+    rate = len(steps) / max(1e-3, killed_at - (deadline - 180))  # hours per second of this run, at least
+    lost = restart["hour"] - steps[-1]
+    print(f"\nkilled at hour {restart['hour']}, bag up to {steps[-1]}: {lost} hours lost ({rate:.0f} h/s)")
+    assert 0 <= lost <= 3.0 * rate + 10, (lost, rate)  # flush_s = 1
+    assert json.loads(ems("repair", str(out / "bag")).stdout)["repaired"] is False  # ems run repaired it already
     with Reader(out / "bag") as reader:
         assert sum(1 for c, _, _ in reader.messages() if c.topic == "/ems/observation") == len(steps)
     res = json.loads(ems("metrics", str(out / "bag"), "--out", str(tmp_path / "m")).stdout)
-    assert res["days"] >= 2 and res["score"] > 0
+    assert res["days"] >= 8 and res["score"] > 0
 
 
 def test_both_readers_decode_every_message_as_published(recorded):

@@ -126,3 +126,57 @@ def test_revision_blend_keeps_lead_one_and_smooths_far_leads():
     assert np.abs(b.point[0, :3] - prev[1:]).mean() < np.abs(a.point[0, :3] - prev[1:]).mean()  # MAC_V falls
     with pytest.raises(ValueError, match="revision_blend"):
         ForecastService(Ramp(), 1, 4, 1, "x", revision_blend=1.0)
+
+
+def test_a_repeated_or_out_of_order_forecast_is_refused_and_the_held_one_stays():
+    planner = Planner(FhcProblem(B, H, 1, 0.5), v_o=1, first_step=10)
+    planner.on_forecast(forecast(10, v_f=2))
+    rogue = forecast(10, v_f=2, value=50.0)
+    with pytest.raises(ValueError, match="origin_step: 10 is not after"):
+        planner.on_forecast(rogue)
+    with pytest.raises(ValueError, match="origin_step: 9 is not after"):
+        planner.on_forecast(forecast(9, v_f=2, value=50.0))
+    assert planner.effective_forecast(11).scenarios[0, 0, 0] == 1.0  # the first, valid one
+    planner.on_state(PlanningState.from_observation(state(10)))
+    planner.on_state(PlanningState.from_observation(state(11)))
+    with pytest.raises(ValueError, match="origin_step: 11 came after hour 11 was planned without it"):
+        planner.on_forecast(forecast(11, v_f=2, value=50.0))
+
+
+@pytest.mark.parametrize("change,needle", [
+    ({"next_origin_step": 5}, "next_origin_step: 5 must follow"),
+    ({"horizon": 0, "point": [], "scenarios": []}, "expected >= 1 each"),
+    ({"weights": [0.0]}, "weights: expected 1 finite values > 0"),
+    ({"scenarios": [float("inf")] * (B * 24)}, "scenarios: non-finite"),
+    ({"scenarios": [1.0] * 3}, "scenarios: expected 1*2*24 values"),
+])
+def test_malformed_forecast_messages_are_refused_by_name(change, needle):
+    fields = dict(origin_step=5, next_origin_step=6, horizon=24, n_scenarios=1, building_ids=["a", "b"],
+                  point=[1.0] * (B * 24), scenarios=[1.0] * (B * 24), weights=[1.0])
+    fields.update(change)
+    with pytest.raises(ValueError, match=needle.replace("*", "\\*")):
+        effective_forecast(ScenarioForecast(**fields))
+
+
+def test_adaptive_commitment_keeps_the_plan_while_the_forecast_holds_still():
+    """theta = 0.5 kWh: an unrevised forecast re-issues the committed plan (no solve), a revision
+    above theta or the age limit re-solves."""
+    planner = Planner(FhcProblem(B, H, 1, 0.5), v_o=1, first_step=10, adaptive_revision_kwh=0.5, adaptive_max_v=3)
+    base = np.full((1, B, 30), 1.0) + np.arange(30) % 5
+
+    def issue(origin, bump=0.0):
+        scen = base[:, :, origin - 10:origin - 10 + H].copy()
+        scen[:, :, 1:] += bump
+        planner.on_forecast(EffectiveForecast(origin, origin + 1, scen, np.ones(1)))
+        return planner.on_state(PlanningState.from_observation(state(origin)))
+
+    first = issue(10)
+    assert first.ok and first.solver != "committed"
+    kept = issue(11)  # the same numbers, one hour on
+    assert kept.solver == "committed" and kept.origin_step == 11 and kept.solve_time_s == 0.0
+    np.testing.assert_array_equal(kept.energy_kwh[:, :H - 1], first.energy_kwh[:, 1:])
+    assert issue(12, bump=0.2 / B).solver == "committed"  # 0.2 kWh for the district: below theta
+    assert issue(13).solver != "committed"  # three hours old: re-solve
+    assert issue(14, bump=1.0).solver != "committed"  # revised by 2 kWh > theta: re-solve
+    with pytest.raises(ValueError, match="adaptive_revision_kwh"):
+        Planner(FhcProblem(B, H, 1, 0.5), v_o=2, first_step=10, adaptive_revision_kwh=0.5)

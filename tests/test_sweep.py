@@ -76,6 +76,7 @@ def test_sweep_runs_on_dask_stores_cells_and_resumes(tmp_path, capsys):
     assert row.rstrip().endswith("|  |")  # v_o = 2 > v_f = 1: no cell
     assert os.path.exists(tmp_path / "sweep.json")
     assert (tmp_path / "scores.png").stat().st_size > 10_000  # the v_F x v_O heatmaps
+    assert not (tmp_path / "forecast_metrics.png").exists()  # drawn for diagonal sweeps only
     assert "## Correlation of forecast metrics with the score" in md
     corr = next(line for line in md.splitlines() if line.startswith("| with switching costs |"))
     assert corr.count("|") == 8  # one column per metric (perfect forecasts: MAE constant, left blank)
@@ -90,3 +91,15 @@ def test_correlation_table_hand_case():
     cells = [c.strip() for c in row.strip("|").split("|")]
     expected_h = float(np.corrcoef([1, 2, 3, 5], [1, 2, 3, 4])[0, 1])
     assert cells == ["all cells", "1.00", "-1.00", "0.00", "", "", f"{expected_h:.2f}"]
+
+
+def test_forecast_metrics_figure_of_a_diagonal(tmp_path):
+    from ems_bringup.sweep import plot_forecast_metrics
+
+    table = pd.DataFrame({"v": [1, 2, 3] * 2, "switching_costs": [True] * 3 + [False] * 3,
+                          "mae": [0.5, 0.52, 0.53] * 2, "issued_mae": [0.5, 0.51, 0.52] * 2,
+                          "mac_v": [0.08, 0.05, 0.03] * 2, "issued_mac_v": [0.08, 0.09, 0.1] * 2,
+                          "mac_h": [0.3] * 6, "es": [float("nan")] * 6})
+    assert plot_forecast_metrics(table, ["v", "switching_costs"], tmp_path / "f.png")
+    assert (tmp_path / "f.png").stat().st_size > 10_000
+    assert not plot_forecast_metrics(table, ["v_f", "v_o"], tmp_path / "g.png")

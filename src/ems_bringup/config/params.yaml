@@ -16,9 +16,12 @@
     solver: "piqp"             # CasADi solver plugin: piqp (default, fastest exact) or ipopt
     seed: 0
     plan_timeout_s: 30.0       # lock-step wait for a plan before the fallback [s wall]
+    solve_budget_s: 0.0        # a solve slower than this [s] is not applied (the fallback acts); 0 = no budget
     model_efficiency: 0.9110434  # one-way efficiency the FHC plans with (sqrt 0.83); 0 = from the community
     plant_iterations: 0        # plant-aware FHC: re-solves with the plan's power-dependent efficiency (0 = constant)
     bag_split_mb: 0            # start a new bag file past this size [MB]; 0 = one file
     replay_bag: ""             # forecast=replay: issue the forecasts recorded in this bag (ems replay sets it)
+    adaptive_revision_kwh: 0.0 # adaptive commitment (v_o = 1): re-solve only when the forecast moved by more [kWh]; 0 = off
+    adaptive_max_v: 12         # ... or when the committed plan is this many hours old
     model_path: ""             # trained forecaster; empty = the default under models/
     revision_blend: 0.0        # stability-aware revision: weight of the previous issue at the last lead (0 = off)

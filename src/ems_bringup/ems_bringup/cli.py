@@ -42,27 +42,62 @@ def _run(args) -> int:
 
 
 def _graph_run(cfg: dict, out: pathlib.Path, quiet: bool, nodes=None, node_params: dict | None = None) -> dict:
-    """Run the graph (default: the four nodes) and write the run's outputs from its bag."""
+    """Run the graph (default: the four nodes) and write the run's outputs from its bag(s).
+
+    A community that dies mid-run is restarted from its bag (repaired first): it resumes at the
+    last recorded hour with the recorded SOC, recording to bag_1, bag_2, ...; the run's timeseries
+    is the killed parts' (rebuilt from their bags) followed by the last part's."""
     import pandas as pd
+
+    from ems_sim.bag import repair_bag
 
     from .bag_summary import read_run_bag
     from .graph import NODES, run_graph_processes, write_node_params
+    from .offline import timeseries_from_bag
     from .outputs import write_outputs
 
-    bag = out / "bag"
-    if bag.exists():
-        shutil.rmtree(bag)
-    raw_ts = out / "timeseries.csv"
-    params = write_node_params(out, {**cfg, "bag_path": str(bag), "timeseries_path": str(raw_ts), **(node_params or {})})
-    timings = run_graph_processes(params, out / "logs", cfg["hours"], cfg["start_step"], not quiet, nodes=nodes or NODES)
-    summary = read_run_bag(bag, cfg["start_step"])
-    timings.update(bag_messages=summary["counts"], solve_s=summary["solve_s"], n_solves=summary["n_solves"])
+    nodes = nodes or NODES
+    for old in [out / "bag", *out.glob("bag_[0-9]*")]:
+        if old.exists():
+            shutil.rmtree(old)
+    bags, parts = [out / "bag"], [out / "timeseries.csv"]
+    params = write_node_params(out, {**cfg, "bag_path": str(bags[0]), "timeseries_path": str(parts[0]),
+                                     **(node_params or {})})
+
+    def resume_community(n: int):
+        if nodes[-1][1] != "community_node" or not bags[-1].exists():
+            return None
+        repair_bag(bags[-1])
+        bags.append(out / f"bag_{n + 1}")
+        parts.append(out / f"timeseries_{n + 1}.csv")
+        return ["-p", f"resume_bag:={bags[-2]}", "-p", f"bag_path:={bags[-1]}", "-p", f"timeseries_path:={parts[-1]}"]
+
+    timings = run_graph_processes(params, out / "logs", cfg["hours"], cfg["start_step"], not quiet, nodes=nodes,
+                                  resume_owner=resume_community)
+    summaries = [read_run_bag(bag, cfg["start_step"]) for bag in bags]
+    summary = summaries[-1]
+    for s in summaries[:-1]:
+        summary["forecasts"] = {**s["forecasts"], **summary["forecasts"]}
+        summary["points"] = {**s["points"], **summary["points"]}
+    counts = {}
+    for s in summaries:
+        for topic, n in s["counts"].items():
+            counts[topic] = counts.get(topic, 0) + n
+    timings.update(bag_messages=counts, solve_s=sum(s["solve_s"] for s in summaries),
+                   n_solves=sum(s["n_solves"] for s in summaries), bags=[b.name for b in bags])
     end = cfg["start_step"] + cfg["hours"]
     if summary["metrics_step"] != end:
         print(f"ems: warning: the bag's newest metrics report is of hour {summary['metrics_step']}, "
               f"not {end}: forecast metrics in kpis.json are partial", file=sys.stderr)
-    return write_outputs(out, cfg, pd.read_csv(raw_ts), summary["metrics"], timings, "graph",
-                         summary["forecasts"], summary["points"])
+    ts = pd.read_csv(parts[-1])
+    if len(bags) > 1:  # the killed parts, up to where the next part resumed
+        killed = [timeseries_from_bag(bag) for bag in bags[:-1]]
+        firsts = [int(pd.read_csv(p).step.min()) if p.exists() else None for p in parts[1:]]
+        pieces = [k[k.step < first] for k, first in zip(killed, firsts)]
+        ts = pd.concat([*pieces, ts], ignore_index=True)
+        for p in parts[1:]:
+            p.unlink(missing_ok=True)
+    return write_outputs(out, cfg, ts, summary["metrics"], timings, "graph", summary["forecasts"], summary["points"])
 
 
 def _replay(args) -> int:

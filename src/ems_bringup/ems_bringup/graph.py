@@ -66,35 +66,64 @@ def _stop(procs: dict, timeout_s: float = 10.0) -> None:
 
 def run_graph_processes(params_file: pathlib.Path, log_dir: pathlib.Path, hours: int, start: int,
                         progress: bool = True, env: dict | None = None, nodes=NODES,
-                        wrap: dict[str, list[str]] | None = None) -> dict:
-    """Start the nodes (default: all four), follow /clock, return when the community has finished.
+                        wrap: dict[str, list[str]] | None = None, max_restarts: int = 3,
+                        resume_owner=None) -> dict:
+    """Start the nodes (default: all four), follow /clock, return when the clock owner (the last
+    node) has finished.
 
+    Supervision: a node other than the clock owner that exits is started again (its log goes on
+    in the same file), up to ``max_restarts`` times per node; the restarts are returned with the
+    sim hour they happened at. A transient-local forecast and plan let the new process pick up.
+    The clock owner is restarted only if ``resume_owner(n)`` (n: its restarts so far) gives the
+    extra ``--ros-args`` to resume it with (e.g. the bag to resume from); None ends the run.
     ``wrap`` maps a node name to a command prefix it is started under, e.g.
     ``{"community_node": ["ip", "netns", "exec", "host1"]}`` to run it in a network namespace.
     """
     env = env or graph_env()
     log_dir.mkdir(parents=True, exist_ok=True)
-    procs, logs = {}, {}
+    procs, logs, restarts = {}, {}, []
     t0 = time.perf_counter()
+
+    def launch(package: str, name: str, extra: tuple = ()) -> None:
+        procs[name] = subprocess.Popen(
+            [*(wrap or {}).get(name, []), executable(package, name), "--ros-args", "--params-file", str(params_file),
+             *extra], env=env, stdout=logs[name], stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+
+    def restarted(package: str, name: str, code: int, extra: tuple = ()) -> None:
+        restarts.append({"node": name, "exit_code": code, "hour": follower.hour,
+                         "wall_s": round(time.perf_counter() - t0, 2)})
+        print(f"ems: {name} exited with code {code} at hour {follower.hour}: restarting it", file=sys.stderr)
+        logs[name].write(f"\n--- ems: exited with code {code}, restarted ---\n")
+        logs[name].flush()
+        launch(package, name, extra)
+
     try:
         for package, name in nodes:
             logs[name] = open(log_dir / f"{name}.log", "w")
-            procs[name] = subprocess.Popen(
-                [*(wrap or {}).get(name, []), executable(package, name), "--ros-args", "--params-file",
-                 str(params_file)],
-                env=env, stdout=logs[name], stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
-        owner = nodes[-1][1]  # the clock owner (community or bag player): the run ends with it
-        with _ClockFollower(env, total=hours, start=start, enabled=progress) as follower:
-            while procs[owner].poll() is None:
-                dead = [n for n, p in procs.items() if p.poll() is not None and n != owner]
-                if dead:
-                    raise GraphError(f"{dead[0]} exited with code {procs[dead[0]].returncode} "
-                                     f"(see {log_dir / (dead[0] + '.log')})")
+            launch(package, name)
+        owner_package, owner = nodes[-1]  # the clock owner (community or bag player): the run ends with it
+        with _ClockFollower(env, total=hours, start=start, enabled=True, show=progress) as follower:
+            while True:
+                code = procs[owner].poll()
+                if code is not None:
+                    n = sum(r["node"] == owner for r in restarts)
+                    extra = resume_owner(n) if code != 0 and resume_owner and n < max_restarts else None
+                    if extra is None:
+                        break
+                    restarted(owner_package, owner, code, tuple(extra))
+                for package, name in nodes[:-1]:
+                    code = procs[name].poll()
+                    if code is None:
+                        continue
+                    if sum(r["node"] == name for r in restarts) >= max_restarts:
+                        raise GraphError(f"{name} exited with code {code} {max_restarts + 1} times "
+                                         f"(see {log_dir / (name + '.log')})")
+                    restarted(package, name, code)
                 follower.poll(0.2)
         code = procs[owner].returncode
         if code != 0:
             raise GraphError(f"{owner} exited with code {code} (see {log_dir / (owner + '.log')})")
-        return {"wall_s": time.perf_counter() - t0}
+        return {"wall_s": time.perf_counter() - t0, "restarts": restarts}
     finally:
         _stop(procs)
         for f in logs.values():
@@ -102,15 +131,18 @@ def run_graph_processes(params_file: pathlib.Path, log_dir: pathlib.Path, hours:
 
 
 class _ClockFollower:
-    """A tqdm bar driven by /clock, in a small rclpy context of this process."""
+    """Follows /clock in a small rclpy context of this process: the sim hour (for the supervisor's
+    record) and, when ``show``, a tqdm bar."""
 
-    def __init__(self, env: dict, total: int, start: int, enabled: bool):
+    def __init__(self, env: dict, total: int, start: int, enabled: bool, show: bool = True):
         self.env, self.total, self.start, self.enabled = env, total, start, enabled
+        self.show = show
+        self.hour = None  # the newest sim hour seen on /clock
 
     def __enter__(self):
         from tqdm import tqdm
 
-        self.bar = tqdm(total=self.total, desc="ems graph", unit="h", disable=not self.enabled, file=sys.stderr)
+        self.bar = tqdm(total=self.total, desc="ems graph", unit="h", disable=not self.show, file=sys.stderr)
         self.node = None
         if not self.enabled:
             return self
@@ -127,8 +159,8 @@ class _ClockFollower:
         return self
 
     def _on_clock(self, msg) -> None:
-        hour = msg.clock.sec // 3600 - self.start
-        self.bar.update(max(0, hour - self.bar.n))
+        self.hour = msg.clock.sec // 3600
+        self.bar.update(max(0, self.hour - self.start - self.bar.n))
 
     def poll(self, timeout_s: float) -> None:
         if self.node is None:

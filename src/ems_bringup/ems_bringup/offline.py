@@ -74,7 +74,8 @@ def metrics_from_bag(bag: str | pathlib.Path) -> dict:
 
 
 def timeseries_from_bag(bag: str | pathlib.Path) -> pd.DataFrame:
-    """The run's timeseries.csv columns that the observations carry (hour k-1 in observation k)."""
+    """The run's timeseries.csv rebuilt from the observations (hour k-1 in observation k). What the
+    optimiser requested is not in the bag: ``requested_energy_kwh`` is the energy applied."""
     rows = []
     for topic, msg in _messages(bag):
         if topic != "/ems/observation" or msg.step == 0:
@@ -82,11 +83,12 @@ def timeseries_from_bag(bag: str | pathlib.Path) -> pd.DataFrame:
         load, solar = np.asarray(msg.non_shiftable_load_kwh), np.asarray(msg.solar_generation_kwh)
         for b, bid in enumerate(msg.building_ids):
             rows.append({"step": int(msg.step) - 1, "building_id": bid, "non_shiftable_load_kwh": load[b],
-                         "solar_generation_kwh": solar[b], "battery_energy_kwh": msg.battery_energy_kwh[b],
+                         "solar_generation_kwh": solar[b], "requested_energy_kwh": msg.battery_energy_kwh[b],
+                         "battery_energy_kwh": msg.battery_energy_kwh[b],
                          "soc_kwh": msg.soc_kwh[b], "net_consumption_kwh": msg.net_consumption_kwh[b],
                          "net_consumption_no_battery_kwh": load[b] - solar[b],
                          "price_per_kwh": msg.previous_price_per_kwh,
-                         "carbon_kg_per_kwh": msg.previous_carbon_kg_per_kwh})
+                         "carbon_kg_per_kwh": msg.previous_carbon_kg_per_kwh, "plan_status": msg.plan_status})
     if not rows:
         raise ValueError(f"bag: {bag} has no observations after the first hour")
     return pd.DataFrame(rows)

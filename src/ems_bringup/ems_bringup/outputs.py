@@ -32,6 +32,12 @@ def fallback_hours(ts: pd.DataFrame) -> int:
     return int(ts.groupby("step")["plan_status"].first().str.startswith("fallback").sum())
 
 
+def fallback_reasons(ts: pd.DataFrame) -> dict:
+    """Hours per fallback reason (the plan_status of hours that did not apply a plan)."""
+    status = ts.groupby("step")["plan_status"].first()
+    return {str(k): int(v) for k, v in status[status.str.startswith("fallback")].value_counts().items()}
+
+
 def forecast_summary(report: dict) -> dict:
     """The forecast metrics of the last MetricsReport: effective and issued; MAE by lead and the
     PIT histogram as lists."""
@@ -61,6 +67,7 @@ def write_outputs(out: pathlib.Path, cfg: dict, ts: pd.DataFrame, report: dict, 
         "forecast": forecast_summary(report),
         "online_metrics_last_step": report,
         "fallback_hours": fallback_hours(ts),
+        "fallback_reasons": fallback_reasons(ts),
         "mode": mode,
         "timings": timings,
         "config": cfg,

@@ -151,6 +151,7 @@ def run_sweep(config_path, sets: dict, grids: dict[str, list[str]], out, schedul
     table = collect(store, [c[0] for c in cells], list(grids))
     write_tables(table, list(grids), out)
     plot_sweep(table, list(grids), out / "scores.png")
+    plot_forecast_metrics(table, list(grids), out / "forecast_metrics.png")
     if failed:
         raise RuntimeError(f"{len(failed)} cell(s) failed (see {store}/*.error.txt): {', '.join(failed)}")
     return table
@@ -282,3 +283,42 @@ def plot_sweep(table: pd.DataFrame, grid_keys: list[str], path: pathlib.Path) ->
         return
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+FORECAST_PANELS = (("mae", "accuracy: MAE (kWh)"), ("mac_v", "vertical stability: MAC_V (kWh)"),
+                   ("mac_h", "horizontal stability: MAC_H (kWh)"), ("es", "Energy Score"),
+                   ("sdc_v", "vertical stability: SDC_V"), ("sdc_h", "horizontal stability: SDC_H"))
+
+
+def plot_forecast_metrics(table: pd.DataFrame, grid_keys: list[str], path: pathlib.Path) -> bool:
+    """forecast_metrics.png of a diagonal sweep: accuracy and vertical / horizontal stability of the
+    effective (solid) and issued (dashed) forecasts against the commitment period, one line per
+    forecast setting (the switching-cost setting does not change the forecasts). False when the
+    sweep has no v axis."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if "v" not in grid_keys or not len(table):
+        return False
+    panels = [(m, t) for m, t in FORECAST_PANELS if m in table and table[m].notna().any()]
+    keys = [k for k in grid_keys if k not in ("v", "switching_costs")]
+    groups = list(table.groupby(keys, sort=True)) if keys else [((), table)]
+    fig, axes = plt.subplots(-(-len(panels) // 3), 3, figsize=(15, 4.2 * -(-len(panels) // 3)),
+                             constrained_layout=True, squeeze=False)
+    for ax, (metric, title) in zip(axes.flat, panels):
+        for i, (values, group) in enumerate(groups):
+            group = group.sort_values("v").drop_duplicates("v")
+            values = values if isinstance(values, tuple) else (values,)
+            label = ", ".join(f"{k}={v}" for k, v in zip(keys, values)) or "forecast"
+            ax.plot(group["v"], group[metric], marker="o", color=f"C{i}", label=f"{label} (effective)")
+            if f"issued_{metric}" in group:
+                ax.plot(group["v"], group[f"issued_{metric}"], ls="--", color=f"C{i}", label=f"{label} (issued)")
+        ax.set(title=title, xlabel="commitment v = v_F = v_O (h)", xticks=sorted(table["v"].unique()))
+    for ax in list(axes.flat)[len(panels):]:
+        ax.axis("off")
+    axes.flat[0].legend(fontsize=8)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True

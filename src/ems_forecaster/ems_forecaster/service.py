@@ -51,6 +51,9 @@ class ForecastService:
         self.method = method
         self.generator = generator
         self.level = level
+        # buildings, exogenous values: a model's columns, else fixed by the first observation taken
+        names = getattr(getattr(forecaster, "model", None), "exogenous_names", None)
+        self._sizes: tuple[int | None, int | None] = (None, len(names) if names is not None else None)
 
     @property
     def n_leads(self) -> int:
@@ -60,12 +63,21 @@ class ForecastService:
         return step >= self.first_step and (step - self.first_step) % self.v_f == 0
 
     def on_observation(self, step: int, load_kwh, solar_kwh, exogenous_row) -> IssuedForecast | None:
-        """Take hour step-1's data (published at the start of hour ``step``); maybe issue a forecast."""
-        self.forecaster.observe(step - 1, np.asarray(load_kwh, float), np.asarray(solar_kwh, float),
-                                np.asarray(exogenous_row, float))
+        """Take hour step-1's data (published at the start of hour ``step``); maybe issue a forecast.
+
+        Input that cannot be used raises ValueError naming the field before anything is stored (a
+        step past a gap would otherwise reset the forecaster's history first), so the next valid
+        observation gives what it would have given without the rejected one."""
+        load = _checked("non_shiftable_load_kwh", load_kwh, self._sizes[0])
+        solar = _checked("solar_generation_kwh", solar_kwh, load.shape[0])
+        exogenous = _checked("exogenous_values", exogenous_row, self._sizes[1])
+        self.forecaster.observe(step - 1, load, solar, exogenous)
+        self._sizes = (load.shape[0], exogenous.shape[0])
         if not self.is_revision_step(step):
             return None
         point = np.ascontiguousarray(self.forecaster.forecast(step, self.n_leads), dtype=float)
+        if not np.all(np.isfinite(point)):  # a backstop: bounded, finite input should never get here
+            raise ValueError(f"point: the forecast of origin {step} has non-finite values")
         if self.revision_blend and self._last is not None:
             shift = step - self._last.origin_step
             overlap = self.n_leads - shift
@@ -87,3 +99,19 @@ class ForecastService:
             method=self.method,
         )
         return self._last
+
+
+# Beyond this magnitude (kWh per building and hour, or an exogenous value) an input is a unit or
+# encoding error, not data; the model's features square it, so it would overflow into inf.
+MAX_ABS = 1e6
+
+
+def _checked(field: str, values, length: int | None) -> np.ndarray:
+    array = np.asarray(values, dtype=float)
+    if array.ndim != 1 or array.size < 1 or (length is not None and array.shape != (length,)):
+        raise ValueError(f"{field}: expected shape ({length if length is not None else 'n >= 1'},), got {array.shape}")
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"{field}: non-finite value at index {int(np.flatnonzero(~np.isfinite(array))[0])}")
+    if np.max(np.abs(array)) > MAX_ABS:
+        raise ValueError(f"{field}: |value| {np.max(np.abs(array)):.3g} > {MAX_ABS:g} (wrong units?)")
+    return array

@@ -12,20 +12,18 @@ from __future__ import annotations
 import datetime
 import math
 import pathlib
-import signal
 import threading
 import time
 
 import numpy as np
-import rclpy
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, QoSProfile
 from rclpy.serialization import deserialize_message, serialize_message
 
 from ems_msgs.msg import BatteryPlan, CommunityObservation, GatewayEvent, MetricsReport, ScenarioForecast
 from ems_sim.bag import BagRecorder
 from ems_sim.dataset import load_phase
+from ems_sim.lockstep import run_clock_owner
+from ems_sim.topics import LATCHED, STREAM
 
 from .devices import DeviceError, ModbusDevice
 from .envelope import Limits, Watchdog, apply_envelope
@@ -33,8 +31,6 @@ from .plans import PlanStore, validate_plan
 from .site import HourMeter, SiteData, battery_state, load_site
 
 # DESIGN.md section 3: reliable, keep-last; the latest forecast and plan transient-local.
-STREAM = QoSProfile(depth=100)
-LATCHED = QoSProfile(depth=100, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 EVENT_TOPIC = "/ems/gateway/event"
 BAG_TOPICS = ("/ems/observation", "/ems/forecast", "/ems/plan", "/ems/metrics", EVENT_TOPIC)
 NAN = float("nan")
@@ -318,6 +314,9 @@ class GatewayNode(Node):
             if wait > 0:
                 self.stop.wait(wait)
 
+    def request_stop(self, *_) -> None:
+        self.stop.set()
+
     def finish(self) -> None:
         """Leave the batteries at the safe setpoint, then close the bag."""
         for i, dev in enumerate(self.batteries):
@@ -332,30 +331,7 @@ class GatewayNode(Node):
 
 
 def main(args=None):
-    rclpy.init(args=args)
-    node = GatewayNode()
-    executor = SingleThreadedExecutor()
-    executor.add_node(node)
-    spinning = threading.Event()
-    spinning.set()
-
-    def spin():
-        while spinning.is_set() and rclpy.ok():
-            executor.spin_once(timeout_sec=0.05)
-
-    spinner = threading.Thread(target=spin, daemon=True)
-    spinner.start()
-    signal.signal(signal.SIGTERM, lambda *_: node.stop.set())
-    signal.signal(signal.SIGINT, lambda *_: node.stop.set())
-    try:
-        node.run()
-    finally:
-        node.finish()
-        spinning.clear()
-        spinner.join()
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown()
+    run_clock_owner(GatewayNode, args)
 
 
 if __name__ == "__main__":

@@ -33,6 +33,8 @@ def validate_plan(origin_step: int, commit_steps: int, horizon: int, status: str
         raise ValueError(f"energy_kwh: expected {n}*{horizon} values, got {energy.size}")
     if not np.all(np.isfinite(energy)):
         raise ValueError("energy_kwh: non-finite value")
+    if commit_steps > horizon:  # the hours it commits to must all have an energy
+        raise ValueError(f"commit_steps: {commit_steps} exceeds the plan's horizon {horizon}")
     return GatewayPlan(int(origin_step), int(commit_steps), energy.reshape(n, horizon))
 
 

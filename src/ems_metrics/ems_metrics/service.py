@@ -25,14 +25,24 @@ class MetricsService:
         self.effective = ForecastTracker(end_step=end_step)
         self.issued = ForecastTracker(end_step=end_step)
         self.last_step = None
+        self.n_buildings: int | None = None  # fixed by the first observation or forecast accepted
+        self.last_forecast: tuple[int, int] | None = None  # (origin, next_origin) of the newest forecast
         self.recent_actuals = collections.deque(maxlen=2 * self.horizon)  # (step, actual[B])
 
     def on_observation(self, step, net_kwh, load_kwh, solar_kwh, previous_price, previous_carbon) -> dict:
-        net = np.asarray(net_kwh, float)
-        uncontrollable = np.asarray(load_kwh, float) - np.asarray(solar_kwh, float)
-        if net.shape != uncontrollable.shape or not np.all(np.isfinite(net)) or not np.all(np.isfinite(uncontrollable)):
-            raise ValueError("net_consumption_kwh, non_shiftable_load_kwh, solar_generation_kwh: "
-                             "must be finite and of one length")
+        # Every check before any state changes: a rejected observation leaves no trace.
+        step = int(step)
+        if self.last_step is not None and step <= self.last_step:
+            raise ValueError(f"step: {step} is not after the last observation's {self.last_step} (a repeat or out of order)")
+        b = self.n_buildings
+        net = _checked("net_consumption_kwh", net_kwh, b)
+        b = net.shape[0]
+        uncontrollable = (_checked("non_shiftable_load_kwh", load_kwh, b)
+                          - _checked("solar_generation_kwh", solar_kwh, b))
+        for name, value in (("previous_price_per_kwh", previous_price), ("previous_carbon_kg_per_kwh", previous_carbon)):
+            if not 0.0 <= float(value) <= MAX_ABS:
+                raise ValueError(f"{name}: expected a finite value in [0, {MAX_ABS:g}], got {value}")
+        self.n_buildings = b
         self.kpis.update(net, uncontrollable, previous_price, previous_carbon)
         self.recent_actuals.append((step - 1, uncontrollable))
         self.effective.observe_actual(step - 1, uncontrollable)
@@ -41,7 +51,28 @@ class MetricsService:
         return self.report()
 
     def on_forecast(self, origin_step, next_origin_step, point, scenarios=None) -> None:
+        """point [B, H_F], scenarios [N, B, H_F] or None; ValueError naming the field if unusable."""
+        origin_step, next_origin_step = int(origin_step), int(next_origin_step)
         point = np.asarray(point, float)
+        if next_origin_step <= origin_step:
+            raise ValueError(f"next_origin_step: {next_origin_step} must follow origin_step {origin_step}")
+        if self.last_forecast is not None and origin_step < self.last_forecast[1]:
+            raise ValueError(f"origin_step: {origin_step} is before the newest forecast's next_origin_step "
+                             f"{self.last_forecast[1]} (a repeat, out of order or overlapping)")
+        if point.ndim != 2 or (self.n_buildings is not None and point.shape[0] != self.n_buildings):
+            raise ValueError(f"point: expected [{self.n_buildings or 'B'}, H_F], got shape {point.shape}")
+        need = next_origin_step - origin_step + self.horizon - 1
+        if point.shape[1] < need:
+            raise ValueError(f"horizon: {point.shape[1]} leads do not cover horizon {self.horizon} "
+                             f"for revision period {next_origin_step - origin_step} (need {need})")
+        _bounded("point", point)
+        if scenarios is not None:
+            scenarios = np.asarray(scenarios, float)
+            if scenarios.ndim != 3 or scenarios.shape[1:] != point.shape:
+                raise ValueError(f"scenarios: expected [N, {point.shape[0]}, {point.shape[1]}], got shape {scenarios.shape}")
+            _bounded("scenarios", scenarios)
+        self.n_buildings = point.shape[0]
+        self.last_forecast = (origin_step, next_origin_step)
         self.issued.add_forecast(origin_step, point, scenarios)
         for k in range(origin_step, next_origin_step):
             lead = k - origin_step
@@ -61,6 +92,11 @@ class MetricsService:
     def on_forecast_msg(self, msg) -> None:
         """From a ScenarioForecast; a malformed one raises ValueError naming the field."""
         b, h, n = len(msg.building_ids), int(msg.horizon), int(msg.n_scenarios)
+        for name, value in (("building_ids", b), ("horizon", h), ("n_scenarios", n)):
+            if value < 1:
+                raise ValueError(f"{name}: expected >= 1, got {value}")
+        if self.n_buildings is not None and b != self.n_buildings:
+            raise ValueError(f"building_ids: {b} buildings, the observations have {self.n_buildings}")
         point = np.asarray(msg.point, float)
         if point.size != b * h or not np.all(np.isfinite(point)):
             raise ValueError(f"point: expected {b}*{h} finite values, got {point.size}")
@@ -84,6 +120,26 @@ class MetricsService:
             out.update({f"{prefix}mae_lead_{i + 1}": v for i, v in enumerate(by_lead) if not _missing(v)})
             out.update({f"{prefix}pit_{i}": v for i, v in enumerate(pit)})
         return out
+
+
+# Beyond this magnitude (kWh per building and hour; $ or kg per kWh) a value is a unit or encoding
+# error, not data: reject it rather than let squares overflow into inf/NaN metrics.
+MAX_ABS = 1e6
+
+
+def _bounded(field: str, array: np.ndarray) -> None:
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"{field}: non-finite value")
+    if array.size and np.max(np.abs(array)) > MAX_ABS:
+        raise ValueError(f"{field}: |value| {np.max(np.abs(array)):.3g} > {MAX_ABS:g} (wrong units?)")
+
+
+def _checked(field: str, values, n: int | None) -> np.ndarray:
+    array = np.asarray(values, float)
+    if array.ndim != 1 or array.size < 1 or (n is not None and array.shape != (n,)):
+        raise ValueError(f"{field}: expected {n or 'one value per building (>= 1)'} values, got shape {array.shape}")
+    _bounded(field, array)
+    return array
 
 
 def _missing(value) -> bool:

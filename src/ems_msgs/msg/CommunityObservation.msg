@@ -5,6 +5,7 @@ string[] building_ids
 float64[] non_shiftable_load_kwh     # hour k-1, per building
 float64[] solar_generation_kwh       # hour k-1, per building
 float64[] battery_energy_kwh         # energy actually applied in hour k-1, +charge (building side)
+string plan_status                   # how hour k-1's energy was chosen: "plan", or the fallback and why
 float64[] net_consumption_kwh        # hour k-1: load - solar + battery
 float64[] soc_kwh                    # state of charge at the start of hour k
 float64[] capacity_kwh               # current (degraded) capacity

@@ -36,4 +36,5 @@ def make_planner(params: dict, n_buildings: int) -> Planner:
     )
     return Planner(problem, v_o, int(params.get("start_step", 0)) + 1,
                    float(params.get("model_efficiency", DEFAULT_MODEL_EFFICIENCY)),
-                   int(params.get("plant_iterations", 0)))
+                   int(params.get("plant_iterations", 0)), float(params.get("adaptive_revision_kwh", 0.0)),
+                   int(params.get("adaptive_max_v", 12)))

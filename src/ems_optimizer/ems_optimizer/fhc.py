@@ -195,7 +195,7 @@ class FhcProblem:
         price, carbon = _array("price", price, (H,)), _array("carbon", carbon, (H,))
         prev = float(_array("prev_district_net", prev_district_net, ()))
         _positive("capacity", capacity)
-        _positive("nominal_power", nominal_power)
+        _positive("nominal_power", power)
         _positive("weights", weights)
         for name, v in (("price", price), ("carbon", carbon)):
             if np.any(v < 0):  # the pieces of max(0, p * net) assume p >= 0

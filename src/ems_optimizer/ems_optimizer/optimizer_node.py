@@ -19,14 +19,20 @@ LATCHED = QoSProfile(depth=100, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 def effective_forecast(msg: ScenarioForecast) -> EffectiveForecast:
     n, b, h = msg.n_scenarios, len(msg.building_ids), msg.horizon
+    if min(n, b, h) < 1:
+        raise ValueError(f"n_scenarios, building_ids, horizon: expected >= 1 each, got {n}, {b}, {h}")
+    if msg.next_origin_step <= msg.origin_step:
+        raise ValueError(f"next_origin_step: {msg.next_origin_step} must follow origin_step {msg.origin_step}")
     scenarios = np.asarray(msg.scenarios, float)
     if scenarios.size != n * b * h:
         raise ValueError(f"scenarios: expected {n}*{b}*{h} values, got {scenarios.size}")
     if not np.all(np.isfinite(scenarios)):
         raise ValueError("scenarios: non-finite value")
     weights = np.asarray(msg.weights, float)
-    if weights.shape != (n,) or not np.all(np.isfinite(weights)):
-        raise ValueError(f"weights: expected {n} finite values, got {weights.size}")
+    if weights.shape != (n,) or not np.all(np.isfinite(weights)) or np.any(weights <= 0):
+        raise ValueError(f"weights: expected {n} finite values > 0, got {weights.tolist()[:5]}")
+    if abs(weights.sum() - 1.0) > 1e-6:  # the objective is their weighted mean: not renormalised here
+        raise ValueError(f"weights: expected to sum to 1, got {weights.sum():.9g}")
     return EffectiveForecast(msg.origin_step, msg.next_origin_step, scenarios.reshape(n, b, h), weights)
 
 
@@ -36,7 +42,8 @@ class OptimizerNode(Node):
         p = self.declare_parameters("", [
             ("start_step", 0), ("v_f", 1), ("v_o", 1), ("horizon", 24), ("switching_costs", True),
             ("solver", "piqp"), ("n_scenarios", 1), ("forecast", "point"),
-            ("model_efficiency", DEFAULT_MODEL_EFFICIENCY), ("plant_iterations", 0),
+            ("model_efficiency", DEFAULT_MODEL_EFFICIENCY), ("plant_iterations", 0), ("solve_budget_s", 0.0),
+            ("adaptive_revision_kwh", 0.0), ("adaptive_max_v", 12),
         ])
         self.params = {x.name: x.value for x in p}
         self.planner = None  # built at the first observation, when the community's size is known
@@ -102,8 +109,12 @@ class OptimizerNode(Node):
         m.solve_time_s = plan.solve_time_s
         m.solver = plan.solver
         m.status = plan.status
-        if not plan.ok:
-            self.get_logger().warning(f"plan {plan.origin_step}: solver status {plan.status}")
+        budget = float(self.params["solve_budget_s"])
+        if plan.ok and budget > 0 and plan.solve_time_s > budget:  # too slow to trust in time: the community falls back
+            m.status = f"over time budget: {plan.solve_time_s:.3g} s > {budget:g} s"
+            m.energy_kwh, m.soc_kwh, m.horizon = [], [], 0
+        if m.status != "optimal":
+            self.get_logger().warning(f"plan {plan.origin_step}: {m.status}")
         self.pub.publish(m)
 
 

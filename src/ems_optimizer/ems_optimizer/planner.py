@@ -40,9 +40,21 @@ class PlanningState:
                 continue
             if value.shape != (n,):
                 raise ValueError(f"{name}: expected {n} values, got {value.size}")
+        if n < 1:
+            raise ValueError("net_consumption_kwh: no buildings (empty)")
         for name, value in {**arrays, "net_consumption_kwh": net}.items():
             if not np.all(np.isfinite(value)):
                 raise ValueError(f"{name}: non-finite value")
+        # What the FHC model needs of them, named by the message's fields (fhc.py checks them too,
+        # but by its own argument names and only once a forecast is there as well).
+        for name in ("capacity_kwh", "nominal_power_kw"):
+            if np.any(arrays[name] <= 0):
+                raise ValueError(f"{name}: expected values > 0, got {arrays[name].tolist()}")
+        if np.any(arrays["efficiency"] <= 0) or np.any(arrays["efficiency"] > 1):
+            raise ValueError(f"efficiency: expected round-trip efficiencies in (0, 1], got {arrays['efficiency'].tolist()}")
+        for name in ("price_per_kwh", "carbon_kg_per_kwh"):
+            if arrays[name].ndim != 1 or np.any(arrays[name] < 0):
+                raise ValueError(f"{name}: expected a list of values >= 0")
         return cls(step=int(obs.step), previous_district_net_kwh=float(net.sum()), **arrays)
 
 
@@ -76,24 +88,38 @@ class Planner:
     root of the round-trip efficiency the community reports. ``plant_iterations`` > 0 makes it
     plant-aware: up to that many re-solves, each with the power-dependent efficiency of the plan
     before (plant.py). A forecast with another number of scenarios than ``problem`` has is
-    planned with a sibling problem, built once on first use."""
+    planned with a sibling problem, built once on first use.
+
+    Adaptive commitment (``adaptive_revision_kwh`` = theta > 0, with v_o = 1): at each hour the
+    planner re-solves only if the forecast of the hours the current plan still covers has been
+    revised by more than theta (the largest change of the district's expected net load), or the
+    plan is ``adaptive_max_v`` hours old; otherwise it re-issues the current plan from this hour
+    (solver "committed"), i.e. the commitment grows while the forecasts hold still."""
 
     def __init__(self, problem: FhcProblem, v_o: int, first_step: int, model_efficiency: float = 0.0,
-                 plant_iterations: int = 0):
+                 plant_iterations: int = 0, adaptive_revision_kwh: float = 0.0, adaptive_max_v: int = 12):
         if v_o < 1:
             raise ValueError(f"v_o: must be >= 1, got {v_o}")
         if not 0.0 <= model_efficiency <= 1.0:
             raise ValueError(f"model_efficiency: expected 0 (from the community) or a value in (0, 1], got {model_efficiency}")
         if plant_iterations < 0:
             raise ValueError(f"plant_iterations: expected a value >= 0, got {plant_iterations}")
+        if adaptive_revision_kwh < 0 or (adaptive_revision_kwh > 0 and v_o != 1):
+            raise ValueError(f"adaptive_revision_kwh: expected 0 (off) or > 0 with v_o = 1, got {adaptive_revision_kwh} "
+                             f"with v_o = {v_o}")
+        if adaptive_revision_kwh and not 1 <= adaptive_max_v <= problem.horizon:
+            raise ValueError(f"adaptive_max_v: expected 1 .. horizon ({problem.horizon}), got {adaptive_max_v}")
         self.model_efficiency = float(model_efficiency)
         self.plant_iterations = int(plant_iterations)
+        self.adaptive_revision_kwh, self.adaptive_max_v = float(adaptive_revision_kwh), int(adaptive_max_v)
+        self._committed = None  # (the plan re-solved last, the district forecast [H] it used)
         self.problem = problem
         self._problems = {problem.n_scenarios: problem}
         self.v_o = int(v_o)
         self.first_step = int(first_step)
         self.forecasts: list[EffectiveForecast] = []
         self.pending: PlanningState | None = None
+        self.last_planned_step: int | None = None
 
     @property
     def horizon(self) -> int:
@@ -103,6 +129,21 @@ class Planner:
         return step >= self.first_step and (step - self.first_step) % self.v_o == 0
 
     def on_forecast(self, forecast: EffectiveForecast) -> PlanResult | None:
+        """Take a forecast; one whose origin is not after the newest one's (a repeat, or out of
+        order) or whose origin hour was already planned without it (late) is refused, and the
+        forecasts already held stay in use."""
+        if self.forecasts and forecast.origin_step <= self.forecasts[-1].origin_step:
+            raise ValueError(f"origin_step: {forecast.origin_step} is not after the newest forecast's "
+                             f"{self.forecasts[-1].origin_step} (a repeat or out of order): ignored")
+        if self.last_planned_step is not None and forecast.origin_step <= self.last_planned_step:
+            raise ValueError(f"origin_step: {forecast.origin_step} came after hour {self.last_planned_step} "
+                             f"was planned without it (late): ignored")
+        if forecast.scenarios.ndim == 3 and forecast.scenarios.shape[1] != self.problem.n_buildings:
+            raise ValueError(f"building_ids: the forecast has {forecast.scenarios.shape[1]} buildings, "
+                             f"the planner {self.problem.n_buildings}")
+        n = forecast.scenarios.shape[0] if forecast.scenarios.ndim == 3 else -1
+        if forecast.weights.shape != (n,) or not np.all(np.isfinite(forecast.weights)) or np.any(forecast.weights <= 0):
+            raise ValueError(f"weights: expected {n} finite values > 0, got shape {forecast.weights.shape}")
         if forecast.scenarios.ndim != 3 or forecast.scenarios.shape[2] < forecast.next_origin_step - forecast.origin_step + self.horizon - 1:
             raise ValueError(
                 f"scenarios: shape {forecast.scenarios.shape} does not cover horizon {self.horizon} "
@@ -125,6 +166,9 @@ class Planner:
         return None
 
     def _check_horizon(self, state: PlanningState) -> None:
+        b = self.problem.n_buildings
+        if state.soc_kwh.shape != (b,):
+            raise ValueError(f"soc_kwh: {state.soc_kwh.size} buildings, the planner has {b}")
         for name in ("price_per_kwh", "carbon_kg_per_kwh"):
             if getattr(state, name).shape[0] < self.horizon:
                 raise ValueError(f"{name}: {getattr(state, name).shape[0]} hours, need {self.horizon}")
@@ -137,15 +181,21 @@ class Planner:
         if forecast is None:
             return None
         self.pending = None
+        self.last_planned_step = state.step
         lead = state.step - forecast.origin_step
         h = self.horizon
         n = forecast.scenarios.shape[0]
         if n not in self._problems:
             self._problems[n] = self.problem.with_scenarios(n)
-        solution = self._solve(self._problems[n], state, forecast.scenarios[:, :, lead:lead + h],
-                               forecast.weights)
+        scenarios = forecast.scenarios[:, :, lead:lead + h]
+        district = forecast.weights @ scenarios.sum(axis=1)  # [H] the expected district net load
+        if self.adaptive_revision_kwh and self._committed is not None:
+            kept = self._keep_committed(state.step, district)
+            if kept is not None:
+                return kept
+        solution = self._solve(self._problems[n], state, scenarios, forecast.weights)
         ok = solution.status == "optimal"
-        return PlanResult(
+        result = PlanResult(
             origin_step=state.step,
             commit_steps=self.v_o,
             forecast_origin_step=forecast.origin_step,
@@ -156,6 +206,23 @@ class Planner:
             solver=solution.solver,
             status=solution.status,
         )
+        self._committed = (result, district) if ok else None
+        return result
+
+    def _keep_committed(self, step: int, district: np.ndarray) -> PlanResult | None:
+        """The committed plan re-issued from ``step``, or None when it is time to re-solve."""
+        plan, used = self._committed
+        age = step - plan.origin_step
+        if age >= self.adaptive_max_v:
+            return None
+        revision = np.max(np.abs(district[: self.horizon - age] - used[age:]))
+        if revision > self.adaptive_revision_kwh:
+            return None
+        pad = np.zeros((plan.energy_kwh.shape[0], age))
+        return dataclasses.replace(
+            plan, origin_step=step, energy_kwh=np.hstack([plan.energy_kwh[:, age:], pad]),
+            soc_kwh=np.hstack([plan.soc_kwh[:, age:], np.repeat(plan.soc_kwh[:, -1:], age, axis=1)]),
+            solve_time_s=0.0, solver="committed")
 
     def _solve(self, problem: FhcProblem, state: PlanningState, scenarios: np.ndarray,
                weights: np.ndarray) -> FhcSolution:

@@ -46,7 +46,10 @@ class Observation:
 class Community:
     """Batteries driven through ``hours`` hours of ``data`` from ``start``."""
 
-    def __init__(self, data: CommunityData, start: int = 0, hours: int | None = None, price_horizon: int = 24):
+    def __init__(self, data: CommunityData, start: int = 0, hours: int | None = None, price_horizon: int = 24,
+                 initial_soc_kwh=None, initial_capacity_kwh=None):
+        """``initial_soc_kwh`` / ``initial_capacity_kwh`` (per building) resume batteries where a
+        recorded run left them (default: CityLearn's empty, new batteries)."""
         hours = data.n_hours - start if hours is None else int(hours)
         if not 0 <= start < data.n_hours:
             raise ValueError(f"start_step: {start} outside 0..{data.n_hours - 1}")
@@ -60,6 +63,14 @@ class Community:
             Battery(b.capacity_kwh, b.nominal_power_kw, b.efficiency, b.capacity_loss_coefficient, b.loss_coefficient)
             for b in data.batteries
         ]
+        for name, values in (("initial_soc_kwh", initial_soc_kwh), ("initial_capacity_kwh", initial_capacity_kwh)):
+            if values is not None and (np.shape(values) != (len(self.batteries),) or not np.all(np.isfinite(values))):
+                raise ValueError(f"{name}: expected {len(self.batteries)} finite values, got {values}")
+        for i, bat in enumerate(self.batteries):
+            if initial_capacity_kwh is not None:
+                bat.capacity_kwh = bat._previous_capacity_kwh = float(initial_capacity_kwh[i])
+            if initial_soc_kwh is not None:
+                bat.soc_kwh = float(np.clip(initial_soc_kwh[i], 0.0, bat.capacity_kwh))
         n = len(data.building_ids)
         self.requested = np.zeros((hours, n))
         self.applied = np.zeros((hours, n))

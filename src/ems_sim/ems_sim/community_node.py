@@ -19,7 +19,7 @@ from rosgraph_msgs.msg import Clock
 from ems_msgs.msg import BatteryPlan, CommunityObservation, MetricsReport, ScenarioForecast
 
 from .bag import BagRecorder
-from .bag_data import battery_custom_data, recorded_run
+from .bag_data import battery_custom_data, last_observation, recorded_run
 from .community import Community
 from .dataset import load_phase
 from .lockstep import LockStep, pace, run_clock_owner
@@ -54,7 +54,7 @@ class CommunityNode(Node, LockStep):
             ("phase", "3"), ("buildings", ""), ("start_step", 0), ("hours", 8760), ("v_o", 1),
             ("horizon", 24), ("plan_timeout_s", 30.0), ("bag_path", ""), ("timeseries_path", ""),
             ("expected_subscribers", 3), ("discovery_timeout_s", 30.0), ("metrics_drain_s", 60.0),
-            ("bag_split_mb", 0.0), ("bag_flush_s", 1.0), ("data_bag", ""), ("rate", 0.0),
+            ("bag_split_mb", 0.0), ("bag_flush_s", 1.0), ("data_bag", ""), ("rate", 0.0), ("resume_bag", ""),
         ])
         self.params = {x.name: x.value for x in p}
         if self.params["data_bag"]:  # a replay: the recorded run's hours, simulated again
@@ -64,7 +64,16 @@ class CommunityNode(Node, LockStep):
             buildings = [b for b in str(self.params["buildings"]).split(",") if b.strip()] or None
             data = load_phase(str(self.params["phase"]), buildings)
             start, hours = int(self.params["start_step"]), int(self.params["hours"])
-        self.community = Community(data, start, hours, price_horizon=int(self.params["horizon"]))
+        soc = capacity = None
+        self.resumed = bool(self.params["resume_bag"])
+        if self.resumed:  # a restart: go on from the last hour the killed community recorded
+            last = last_observation(self.params["resume_bag"])
+            end = start + hours
+            start, hours = int(last.step), end - int(last.step)
+            soc, capacity = np.asarray(last.soc_kwh, float), np.asarray(last.capacity_kwh, float)
+            self.get_logger().warning(f"resuming at hour {start} from {self.params['resume_bag']}")
+        self.community = Community(data, start, hours, price_horizon=int(self.params["horizon"]),
+                                   initial_soc_kwh=soc, initial_capacity_kwh=capacity)
         self.v_o = int(self.params["v_o"])
         if self.v_o < 1:
             raise ValueError(f"v_o: must be >= 1, got {self.v_o}")
@@ -103,6 +112,8 @@ class CommunityNode(Node, LockStep):
         status = msg.status
         if status == "optimal":
             try:
+                if list(msg.building_ids) != list(self.community.data.building_ids):
+                    raise ValueError(f"building_ids: {list(msg.building_ids)} are not the community's")
                 energy = np.asarray(msg.energy_kwh, float)
                 if energy.size != n * msg.horizon:
                     raise ValueError(f"energy_kwh: expected {n}*{msg.horizon} values, got {energy.size}")
@@ -127,6 +138,7 @@ class CommunityNode(Node, LockStep):
         clock.clock.sec, clock.clock.nanosec = divmod(self.now_ns, 1_000_000_000)
         self.clock_pub.publish(clock)
         obs = observation_msg(self.community.observation(step), self.now_ns)
+        obs.plan_status = self.status[step - 1 - self.community.start]
         self.obs_pub.publish(obs)
         if self.recorder:
             self.recorder.write("/clock", self.now_ns, serialize_message(clock))
@@ -149,7 +161,7 @@ class CommunityNode(Node, LockStep):
             if self.stop_requested:
                 break
             started = time.monotonic()
-            why = "first hour: no battery energy"
+            why = "fallback: resumed after a restart, no battery energy" if self.resumed else "first hour: no battery energy"
             energy = np.zeros(com.n_buildings)
             if step > com.start:
                 self.publish_hour(step)

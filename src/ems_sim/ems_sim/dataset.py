@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import importlib.resources
 import json
+import pathlib
 from typing import Sequence
 
 import numpy as np
@@ -90,10 +91,12 @@ def building_name(building: str | int) -> str:
     return text if text.startswith("Building_") else f"Building_{text}"
 
 
-def _phase_folder(phase: str):
+def _phase_folder(phase: str, root=None):
     phase = str(phase).strip()
     if phase not in PHASES:
         raise DatasetError(f"phase: unknown CityLearn 2022 phase {phase!r}; choose one of {', '.join(PHASES)}")
+    if root is not None:
+        return pathlib.Path(root) / f"citylearn_challenge_2022_phase_{phase}"
     try:
         root = importlib.resources.files("citylearn") / "data"
     except ModuleNotFoundError as exc:  # pragma: no cover - set-up error
@@ -101,12 +104,110 @@ def _phase_folder(phase: str):
     return root / f"citylearn_challenge_2022_phase_{phase}"
 
 
-def load_phase(phase: str | int = "3", buildings: Sequence[str | int] | None = None) -> CommunityData:
-    """Load a CityLearn 2022 phase; ``buildings`` selects ids of that phase (default: all included)."""
+def _read_schema(folder) -> dict:
+    try:
+        schema = json.loads((folder / "schema.json").read_text())
+    except FileNotFoundError:
+        raise DatasetError(f"schema.json: no such file in {folder}") from None
+    except (OSError, UnicodeDecodeError, ValueError) as exc:  # json.JSONDecodeError is a ValueError
+        raise DatasetError(f"schema.json: cannot read it as JSON ({exc})") from None
+    if not isinstance(schema, dict) or not isinstance(schema.get("buildings"), dict):
+        raise DatasetError("schema.json: needs a 'buildings' mapping")
+    return schema
+
+
+def _read_csv(folder, file) -> pd.DataFrame:
+    if not isinstance(file, str) or not file:
+        raise DatasetError(f"schema.json: a building's data file name is {file!r}")
+    try:
+        frame = pd.read_csv(folder / file)
+    except FileNotFoundError:
+        raise DatasetError(f"{file}: no such file in {folder}") from None
+    except (OSError, UnicodeDecodeError, ValueError) as exc:  # pandas' parser and empty-data errors are ValueErrors
+        raise DatasetError(f"{file}: cannot read it as CSV ({exc})") from None
+    if frame.empty:
+        raise DatasetError(f"{file}: no rows")
+    return frame
+
+
+def _column(frame: pd.DataFrame, file: str, column: str, minimum: float | None = None) -> np.ndarray:
+    """One numeric column, every value checked."""
+    if column not in frame.columns:
+        raise DatasetError(f"{file}: column {column!r} is missing")
+    values = pd.to_numeric(frame[column], errors="coerce").to_numpy(float)
+    bad = ~np.isfinite(values)
+    if bad.any():
+        row = int(np.flatnonzero(bad)[0])
+        raise DatasetError(f"{file}: column {column!r}, row {row + 1}: {frame[column].iloc[row]!r} is not a finite number")
+    if minimum is not None and np.any(values < minimum):
+        row = int(np.flatnonzero(values < minimum)[0])
+        raise DatasetError(f"{file}: column {column!r}, row {row + 1}: {values[row]!r} is below {minimum:g} "
+                           f"(wrong units or sign?)")
+    return values
+
+
+def _battery(name: str, entry: dict) -> BatterySpec:
+    where = f"schema.json: {name}.electrical_storage.attributes"
+    storage = entry.get("electrical_storage")
+    attrs = storage.get("attributes") if isinstance(storage, dict) else None
+    if not isinstance(attrs, dict):
+        raise DatasetError(f"{where}: missing (every building needs its battery)")
+    values = {}
+    # attribute, default (None: required), and whether the value must be > 0 (else >= 0); efficiency <= 1 too
+    for key, default, positive in (("capacity", None, True), ("nominal_power", None, True), ("efficiency", 0.9, True),
+                                   ("capacity_loss_coefficient", 1e-5, False), ("loss_coefficient", 0.0, False)):
+        if key not in attrs and default is None:
+            raise DatasetError(f"{where}.{key}: missing")
+        raw = attrs.get(key, default)
+        try:
+            value = float(raw)
+        except (TypeError, ValueError):
+            raise DatasetError(f"{where}.{key}: {raw!r} is not a number") from None
+        if not np.isfinite(value) or (value <= 0 if positive else value < 0) or (key == "efficiency" and value > 1):
+            bound = "in (0, 1]" if key == "efficiency" else "> 0" if positive else ">= 0"
+            raise DatasetError(f"{where}.{key}: {raw!r} must be finite and {bound}")
+        values[key] = value
+    return BatterySpec(capacity_kwh=values["capacity"], nominal_power_kw=values["nominal_power"],
+                       efficiency=values["efficiency"], capacity_loss_coefficient=values["capacity_loss_coefficient"],
+                       loss_coefficient=values["loss_coefficient"])
+
+
+LOAD_COLUMN, SOLAR_COLUMN = "Equipment Electric Power [kWh]", "Solar Generation [W/kW]"
+PRICE_COLUMN, CARBON_COLUMN = "Electricity Pricing [$]", "kg_CO2/kWh"
+# weather.csv's columns, read by name in this order (WEATHER_COLUMNS are their names here)
+CSV_WEATHER_COLUMNS = (
+    "Outdoor Drybulb Temperature [C]",
+    "Relative Humidity [%]",
+    "Diffuse Solar Radiation [W/m2]",
+    "Direct Solar Radiation [W/m2]",
+    "6h Prediction Outdoor Drybulb Temperature [C]",
+    "12h Prediction Outdoor Drybulb Temperature [C]",
+    "24h Prediction Outdoor Drybulb Temperature [C]",
+    "6h Prediction Relative Humidity [%]",
+    "12h Prediction Relative Humidity [%]",
+    "24h Prediction Relative Humidity [%]",
+    "6h Prediction Diffuse Solar Radiation [W/m2]",
+    "12h Prediction Diffuse Solar Radiation [W/m2]",
+    "24h Prediction Diffuse Solar Radiation [W/m2]",
+    "6h Prediction Direct Solar Radiation [W/m2]",
+    "12h Prediction Direct Solar Radiation [W/m2]",
+    "24h Prediction Direct Solar Radiation [W/m2]",
+)
+SIM_CALENDAR_COLUMNS = ("Month", "Hour", "Day Type", "Daylight Savings Status")
+
+
+def load_phase(phase: str | int = "3", buildings: Sequence[str | int] | None = None, root=None) -> CommunityData:
+    """Load a CityLearn 2022 phase; ``buildings`` selects ids of that phase (default: all included).
+
+    ``root``: a folder holding ``citylearn_challenge_2022_phase_{phase}`` (default: the citylearn
+    package's data). A file, column or value that cannot be used raises DatasetError naming it:
+    missing files or columns, non-numeric or empty cells, negative loads, PV generation, tariff or
+    carbon intensity, files of different lengths (a gap), or a missing battery attribute.
+    """
     phase = str(phase)
-    folder = _phase_folder(phase)
-    schema = json.loads((folder / "schema.json").read_text())
-    entries = {name: b for name, b in schema["buildings"].items() if b.get("include", True)}
+    folder = _phase_folder(phase, root)
+    schema = _read_schema(folder)
+    entries = {name: b for name, b in schema["buildings"].items() if isinstance(b, dict) and b.get("include", True)}
     names = list(entries) if buildings is None else [building_name(b) for b in buildings]
     unknown = [n for n in names if n not in entries]
     if unknown:
@@ -117,40 +218,52 @@ def load_phase(phase: str | int = "3", buildings: Sequence[str | int] | None = N
         raise DatasetError("buildings: empty selection")
 
     first = entries[names[0]]
-    weather = pd.read_csv(folder / first["weather"])
-    pricing = pd.read_csv(folder / first["pricing"])
-    carbon = pd.read_csv(folder / first["carbon_intensity"])
-    weather.columns = list(WEATHER_COLUMNS)
+    files = {}
+    for key in ("weather", "pricing", "carbon_intensity"):
+        if key not in first:
+            raise DatasetError(f"schema.json: {names[0]}.{key} (its data file) is missing")
+        files[key] = first[key]
+    weather = _read_csv(folder, files["weather"])
+    for c in CSV_WEATHER_COLUMNS:
+        _column(weather, files["weather"], c)
+    weather_values = weather[list(CSV_WEATHER_COLUMNS)].to_numpy(float)  # (the frame's memory layout, as always)
+    price = _column(_read_csv(folder, files["pricing"]), files["pricing"], PRICE_COLUMN, minimum=0.0)
+    carbon = _column(_read_csv(folder, files["carbon_intensity"]), files["carbon_intensity"], CARBON_COLUMN, minimum=0.0)
 
     loads, solar, batteries, calendar = [], [], [], None
+    lengths = {files["weather"]: len(weather_values), files["pricing"]: len(price), files["carbon_intensity"]: len(carbon)}
     for name in names:
         entry = entries[name]
-        sim = pd.read_csv(folder / entry["energy_simulation"])
-        loads.append(sim["Equipment Electric Power [kWh]"].to_numpy(float))
-        pv_kw = float(entry["pv"]["attributes"]["nominal_power"]) if entry.get("pv") else 0.0
+        file = entry.get("energy_simulation")
+        sim = _read_csv(folder, file)
+        lengths[file] = len(sim)
+        loads.append(_column(sim, file, LOAD_COLUMN, minimum=0.0))
+        try:
+            pv_kw = float(entry["pv"]["attributes"]["nominal_power"]) if entry.get("pv") else 0.0
+        except (KeyError, TypeError, ValueError):
+            raise DatasetError(f"schema.json: {name}.pv.attributes.nominal_power is missing or not a number") from None
+        if not np.isfinite(pv_kw) or pv_kw < 0:
+            raise DatasetError(f"schema.json: {name}.pv.attributes.nominal_power: {pv_kw} must be >= 0")
         # CityLearn's PV.get_generation: nominal power [kW] * inverter AC power per kW [W/kW] / 1000.
-        solar.append(pv_kw * sim["Solar Generation [W/kW]"].to_numpy(float) / 1000.0)
-        attrs = entry["electrical_storage"]["attributes"]
-        batteries.append(
-            BatterySpec(
-                capacity_kwh=float(attrs["capacity"]),
-                nominal_power_kw=float(attrs["nominal_power"]),
-                efficiency=float(attrs.get("efficiency", 0.9)),
-                capacity_loss_coefficient=float(attrs.get("capacity_loss_coefficient", 1e-5)),
-                loss_coefficient=float(attrs.get("loss_coefficient", 0.0)),
-            )
-        )
+        solar.append(pv_kw * _column(sim, file, SOLAR_COLUMN, minimum=0.0) / 1000.0)
+        batteries.append(_battery(name, entry))
         if calendar is None:
-            calendar = sim[["Month", "Hour", "Day Type", "Daylight Savings Status"]].to_numpy(float)
+            for c in SIM_CALENDAR_COLUMNS:
+                _column(sim, file, c)
+            calendar = sim[list(SIM_CALENDAR_COLUMNS)].to_numpy(float)
+    if len(set(lengths.values())) > 1:  # a gap: rows missing from one file would shift every later hour
+        expected = max(lengths.values())
+        short = ", ".join(f"{f} ({n})" for f, n in lengths.items() if n != expected)
+        raise DatasetError(f"{short}: fewer rows than the other files ({expected}): every file needs the same hours")
 
-    exogenous = np.column_stack([weather.to_numpy(float), calendar])
+    exogenous = np.column_stack([weather_values, calendar])
     data = CommunityData(
         phase=phase,
         building_ids=tuple(names),
         non_shiftable_load_kwh=np.column_stack(loads),
         solar_generation_kwh=np.column_stack(solar),
-        price_per_kwh=pricing.iloc[:, 0].to_numpy(float),
-        carbon_kg_per_kwh=carbon.iloc[:, 0].to_numpy(float),
+        price_per_kwh=price,
+        carbon_kg_per_kwh=carbon,
         exogenous=exogenous,
         batteries=tuple(batteries),
     )

@@ -35,6 +35,8 @@ class PlanBook:
             raise ValueError("energy_kwh: non-finite value")
         if plan.commit_steps < 1:
             raise ValueError("commit_steps: must be >= 1")
+        if plan.horizon < plan.commit_steps:  # the hours it commits to must all have an energy
+            raise ValueError(f"commit_steps: {plan.commit_steps} exceeds the plan's horizon {plan.horizon}")
         if self.latest is None or plan.origin_step >= self.latest.origin_step:
             self.latest = plan
 
