@@ -27,6 +27,25 @@ def observations(bag):
     return [store.deserialize_cdr(m.data, m.msgtype) for m in read_bag(bag, ["/ems/observation"])]
 
 
+def run_and_kill(out, node: str, topic: str, after: int) -> str:
+    """`ems run` of BASE at 15 h/s; SIGKILL ``node`` once the bag holds ``after`` messages on
+    ``topic``; the run must still finish. Returns its stderr."""
+    proc = subprocess.Popen([sys.executable, "-m", "ems_bringup.cli", "run", "--out", str(out), "--quiet", *BASE,
+                             "--rate", "15"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=dict(os.environ))
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        time.sleep(0.5)
+        if (out / "bag").exists() and sum(1 for _ in read_bag(out / "bag", [topic])) >= after:
+            break
+    pids = subprocess.run(["pgrep", "-f", f"{node}.*{out}"], capture_output=True, text=True).stdout.split()
+    assert len(pids) == 1, f"{node} not found"
+    os.kill(int(pids[0]), 9)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+    return err
+
+
 @pytest.fixture(scope="module")
 def undisturbed(tmp_path_factory):
     out = tmp_path_factory.mktemp("undisturbed") / "run"
@@ -36,19 +55,7 @@ def undisturbed(tmp_path_factory):
 
 def test_optimizer_killed_and_restarted(tmp_path, undisturbed):
     out = tmp_path / "run"
-    proc = subprocess.Popen([sys.executable, "-m", "ems_bringup.cli", "run", "--out", str(out), "--quiet", *BASE,
-                             "--rate", "15"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=dict(os.environ))
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:  # kill it once it has planned a few dozen hours
-        time.sleep(0.5)
-        if (out / "bag").exists() and sum(1 for _ in read_bag(out / "bag", ["/ems/plan"])) >= 30:
-            break
-    pids = subprocess.run(["pgrep", "-f", f"optimizer_node.*{out}"], capture_output=True, text=True).stdout.split()
-    assert len(pids) == 1
-    os.kill(int(pids[0]), 9)
-    _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 0, err
+    err = run_and_kill(out, "optimizer_node", "/ems/plan", 30)  # once it has planned a few dozen hours
     assert "optimizer_node exited with code -9" in err and "restarting it" in err
     kpis = json.loads((out / "kpis.json").read_text())
     (restart,) = kpis["timings"]["restarts"]
@@ -143,19 +150,7 @@ def test_community_killed_and_resumed_from_its_bag(tmp_path, undisturbed):
     community at the last recorded hour with the recorded SOC (recording to bag_1), and the run
     finishes with every hour once in timeseries.csv and in the bags."""
     out = tmp_path / "run"
-    proc = subprocess.Popen([sys.executable, "-m", "ems_bringup.cli", "run", "--out", str(out), "--quiet", *BASE,
-                             "--rate", "15"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=dict(os.environ))
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        time.sleep(0.5)
-        if (out / "bag").exists() and sum(1 for _ in read_bag(out / "bag", ["/ems/observation"])) >= 40:
-            break
-    pids = subprocess.run(["pgrep", "-f", f"community_node.*{out}"], capture_output=True, text=True).stdout.split()
-    assert len(pids) == 1
-    os.kill(int(pids[0]), 9)
-    _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 0, err
+    run_and_kill(out, "community_node", "/ems/observation", 40)
     kpis = json.loads((out / "kpis.json").read_text())
     assert [r["node"] for r in kpis["timings"]["restarts"]] == ["community_node"]
     assert kpis["timings"]["bags"] == ["bag", "bag_1"]
