@@ -77,6 +77,8 @@ def test_sweep_runs_on_dask_stores_cells_and_resumes(tmp_path, capsys):
     assert os.path.exists(tmp_path / "sweep.json")
     assert (tmp_path / "scores.png").stat().st_size > 10_000  # the v_F x v_O heatmaps
     assert not (tmp_path / "forecast_metrics.png").exists()  # drawn for diagonal sweeps only
+    assert len(list((tmp_path / "cells").glob("*.district.npz"))) == 6
+    assert (tmp_path / "net_load.png").stat().st_size > 10_000  # v_f = v_o = 1, with and without switching costs
     assert "## Correlation of forecast metrics with the score" in md
     corr = next(line for line in md.splitlines() if line.startswith("| with switching costs |"))
     assert corr.count("|") == 8  # one column per metric (perfect forecasts: MAE constant, left blank)

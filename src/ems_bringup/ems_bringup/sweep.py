@@ -19,6 +19,7 @@ import pathlib
 import re
 import time
 
+import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
@@ -77,7 +78,8 @@ def cell_id(point: dict) -> str:
 
 
 def run_cell(cfg: dict) -> dict:
-    """One closed loop in this process; the row of results.csv (KPIs and forecast metrics)."""
+    """One closed loop in this process; the row of results.csv (KPIs and forecast metrics), and
+    under "district" the hourly district net load with and without batteries (net_load.png)."""
     from .inproc import run_inproc
 
     res = run_inproc(cfg, progress=False)
@@ -87,7 +89,9 @@ def run_cell(cfg: dict) -> dict:
     for group, prefix in (("effective", ""), ("issued", "issued_")):
         row.update({prefix + m: forecast[group].get(m) for m in FORECAST_METRICS})
     row.update(fallback_hours=fallback_hours(res["timeseries"]), wall_s=res["timings"]["wall_s"], solve_s=res["timings"]["solve_s"])
-    return row
+    district = res["timeseries"].groupby("step")[["net_consumption_kwh", "net_consumption_no_battery_kwh"]].sum()
+    return {**row, "district": {"step": district.index.to_numpy(), "net": district.iloc[:, 0].to_numpy(),
+                                "no_battery": district.iloc[:, 1].to_numpy()}}
 
 
 def prepare_model(cfg: dict) -> str:
@@ -140,6 +144,7 @@ def run_sweep(config_path, sets: dict, grids: dict[str, list[str]], out, schedul
                     failed.append(cid)
                     (store / f"{cid}.error.txt").write_text(f"{type(exc).__name__}: {exc}\n")
                 else:
+                    np.savez_compressed(store / f"{cid}.district.npz", **row.pop("district"))
                     _store(store / f"{cid}.json", {"id": cid, "grid": point, "result": row, "config": cfg})
                     (store / f"{cid}.error.txt").unlink(missing_ok=True)
                 bar.update()
@@ -152,6 +157,7 @@ def run_sweep(config_path, sets: dict, grids: dict[str, list[str]], out, schedul
     write_tables(table, list(grids), out)
     plot_sweep(table, list(grids), out / "scores.png")
     plot_forecast_metrics(table, list(grids), out / "forecast_metrics.png")
+    plot_sweep_net_load(store, cells, out / "net_load.png")
     if failed:
         raise RuntimeError(f"{len(failed)} cell(s) failed (see {store}/*.error.txt): {', '.join(failed)}")
     return table
@@ -248,7 +254,6 @@ def plot_sweep(table: pd.DataFrame, grid_keys: list[str], path: pathlib.Path) ->
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
 
     if not len(table):
         return
@@ -321,4 +326,26 @@ def plot_forecast_metrics(table: pd.DataFrame, grid_keys: list[str], path: pathl
     axes.flat[0].legend(fontsize=8)
     fig.savefig(path, dpi=110)
     plt.close(fig)
+    return True
+
+
+def plot_sweep_net_load(store: pathlib.Path, cells, path: pathlib.Path) -> bool:
+    """net_load.png: the district net load of the cells at the sweep's shortest commitment (e.g.
+    the oracle against the EMS, with and without switching costs), one week and the ramps of the
+    year. False when fewer than two such cells have their series stored."""
+    from .report import plot_net_load_comparison
+
+    shortest = min(cfg["v_o"] for _, _, cfg in cells) if cells else None
+    runs = {}
+    for cid, point, cfg in cells:
+        series = store / f"{cid}.district.npz"
+        if cfg["v_o"] != shortest or cfg["v_f"] != cfg["v_o"] or not series.exists():
+            continue
+        d = np.load(series)
+        label = ", ".join(f"{k}={v}" for k, v in point.items() if k not in ("v", "v_f", "v_o")) or cid
+        runs[label] = pd.DataFrame({"step": d["step"], "net_consumption_kwh": d["net"],
+                                    "net_consumption_no_battery_kwh": d["no_battery"]})
+    if len(runs) < 2:
+        return False
+    plot_net_load_comparison(path, runs)
     return True
