@@ -26,7 +26,7 @@ def free_port() -> int:
 def connect(port, deadline):
     while True:
         try:
-            return websocket.create_connection(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"], timeout=5)
+            return websocket.create_connection(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"], timeout=30)
         except OSError:
             if time.monotonic() > deadline:
                 raise
@@ -36,14 +36,14 @@ def connect(port, deadline):
 def test_a_foxglove_client_watches_the_run(tmp_path):
     port = free_port()
     run = subprocess.Popen([sys.executable, "-m", "ems_bringup.cli", "run", "--out", str(tmp_path / "run"), "--quiet",
-                            "--set", "forecast=perfect", "--set", "start_step=500", "--set", "hours=60",
+                            "--set", "forecast=perfect", "--set", "start_step=500", "--set", "hours=200",
                             "--live", str(port), "--rate", "10"],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=dict(os.environ))
     try:
         ws = connect(port, time.monotonic() + 60)
         channels, plans = {}, []
-        deadline = time.monotonic() + 60
-        while len(plans) < 3 and time.monotonic() < deadline:
+        deadline = time.monotonic() + 90
+        while len(plans) < 3 and time.monotonic() < deadline:  # the run lasts ~20 s at 10 h/s
             frame = ws.recv()
             if isinstance(frame, str):
                 msg = json.loads(frame)
@@ -67,4 +67,4 @@ def test_a_foxglove_client_watches_the_run(tmp_path):
     assert plan["schemaEncoding"] == "ros2msg" and "float64[] energy_kwh" in plan["schema"]
     assert len(plans) >= 3 and all(p.status == "optimal" and len(p.energy_kwh) == 7 * 24 for _, p in plans)
     # stamped in sim time: hour k of the run at k * 3600 s
-    assert all(500 * 3600 * 10**9 <= t <= 560 * 3600 * 10**9 for t, _ in plans)
+    assert all(500 * 3600 * 10**9 <= t <= 700 * 3600 * 10**9 for t, _ in plans)

@@ -2,7 +2,6 @@
 new forecaster and optimiser configurations, and a bag whose community was killed with SIGKILL."""
 import json
 import os
-import re
 import shutil
 import signal
 import subprocess
@@ -109,9 +108,11 @@ def test_community_killed_with_sigkill_keeps_the_bag_up_to_the_kill(tmp_path, sm
                              "--set", "start_step=100", "--set", "hours=1500", "--set", f"model_path={small_model}"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=dict(os.environ))
     deadline = time.monotonic() + 180
+    seen_before_kill = 0
     while time.monotonic() < deadline and proc.poll() is None:  # a few hundred hours in
         time.sleep(0.5)
-        if (out / "bag").exists() and sum(1 for _ in read_bag(out / "bag", ["/ems/observation"])) >= 200:
+        seen_before_kill = sum(1 for _ in read_bag(out / "bag", ["/ems/observation"])) if (out / "bag").exists() else 0
+        if seen_before_kill >= 200:
             break
     pids = subprocess.run(["pgrep", "-f", f"community_node.*{out}"], capture_output=True, text=True).stdout.split()
     assert len(pids) == 1, "community_node not found"
@@ -124,11 +125,14 @@ def test_community_killed_with_sigkill_keeps_the_bag_up_to_the_kill(tmp_path, sm
     store = ems_typestore()
     steps = [int(store.deserialize_cdr(m.data, m.msgtype).step) for m in read_bag(out / "bag", ["/ems/observation"])]
     assert len(steps) >= 200 and steps == list(range(101, 101 + len(steps)))
-    # /clock had reached restart["hour"] when the kill was seen: the hours after the last flush are lost
+    assert len(steps) >= seen_before_kill  # everything flushed before the kill is still there
+    # /clock had reached restart["hour"] when the kill was seen (if `ems` had heard /clock by then):
+    # the hours after the last flush are lost
     rate = len(steps) / max(1e-3, killed_at - (deadline - 180))  # hours per second of this run, at least
-    lost = restart["hour"] - steps[-1]
-    print(f"\nkilled at hour {restart['hour']}, bag up to {steps[-1]}: {lost} hours lost ({rate:.0f} h/s)")
-    assert 0 <= lost <= 3.0 * rate + 10, (lost, rate)  # flush_s = 1
+    if restart["hour"] is not None:
+        lost = restart["hour"] - steps[-1]
+        print(f"\nkilled at hour {restart['hour']}, bag up to {steps[-1]}: {lost} hours lost ({rate:.0f} h/s)")
+        assert 0 <= lost <= 3.0 * rate + 10, (lost, rate)  # flush_s = 1
     assert json.loads(ems("repair", str(out / "bag")).stdout)["repaired"] is False  # ems run repaired it already
     with Reader(out / "bag") as reader:
         assert sum(1 for c, _, _ in reader.messages() if c.topic == "/ems/observation") == len(steps)

@@ -6,6 +6,8 @@ The node forwards the CDR bytes it receives (raw subscriptions): no decoding, no
 """
 from __future__ import annotations
 
+import struct
+
 import foxglove
 import rclpy
 from rclpy.node import Node
@@ -22,6 +24,7 @@ class LiveViewNode(Node):
         store = ems_typestore()
         self.server = foxglove.start_server(name="ems", host=str(params["live_host"]), port=int(params["live_port"]))
         self.channels = {}
+        self.sim_ns = 0
         for topic in SIM_TOPICS:
             msgtype = EMS_TOPICS[topic][0]
             schema = foxglove.Schema(name=msgtype, encoding="ros2msg",
@@ -32,7 +35,13 @@ class LiveViewNode(Node):
         self.get_logger().info(f"Foxglove live view on ws://{params['live_host']}:{self.server.port}")
 
     def forward(self, topic: str, raw: bytes) -> None:
-        self.channels[topic].log(bytes(raw), log_time=self.get_clock().now().nanoseconds)
+        """Log at sim time: the message's own stamp (every EMS message and /clock starts with a
+        builtin_interfaces/Time), or the newest /clock if that is later (a stamp not yet set)."""
+        sec, nanosec = struct.unpack_from("<iI" if raw[1] == 1 else ">iI", raw, 4)  # after the CDR header
+        stamp = sec * 1_000_000_000 + nanosec
+        if topic == "/clock":
+            self.sim_ns = max(self.sim_ns, stamp)
+        self.channels[topic].log(bytes(raw), log_time=max(stamp, self.sim_ns))
 
     def destroy_node(self):
         self.server.stop()
