@@ -188,8 +188,10 @@ class Planner:
         if n not in self._problems:
             self._problems[n] = self.problem.with_scenarios(n)
         scenarios = forecast.scenarios[:, :, lead:lead + h]
-        district = forecast.weights @ scenarios.sum(axis=1)  # [H] the expected district net load
-        if self.adaptive_revision_kwh and self._committed is not None:
+        district = None
+        if self.adaptive_revision_kwh:  # only adaptive commitment compares forecasts
+            district = forecast.weights @ scenarios.sum(axis=1)  # [H] the expected district net load
+        if district is not None and self._committed is not None:
             kept = self._keep_committed(state.step, district)
             if kept is not None:
                 return kept
@@ -206,7 +208,7 @@ class Planner:
             solver=solution.solver,
             status=solution.status,
         )
-        self._committed = (result, district) if ok else None
+        self._committed = (result, district) if ok and district is not None else None
         return result
 
     def _keep_committed(self, step: int, district: np.ndarray) -> PlanResult | None:
