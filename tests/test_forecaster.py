@@ -233,6 +233,22 @@ def test_train_and_evaluate_on_phases(tmp_path):
     assert 0 < report["mae"] < 1.0 and report["n_origins"] == 8760 - WINDOW
 
 
+
+def test_a_stale_cached_model_is_retrained_and_a_given_one_is_kept(tmp_path, monkeypatch):
+    from ems_forecaster.factory import default_model_path, load_or_train
+
+    monkeypatch.setenv("EMS_MODEL_DIR", str(tmp_path))
+    cached = default_model_path(1, 0)
+    stale = train_from_phase("1", ["1"], n_leads=1, seed=0, path=cached, progress=False, **SMALL)
+    assert stale.settings() != NetLoadForecaster(1, seed=0).settings()
+    kept = load_or_train(1, 0, cached, progress=False)  # given explicitly: used as it is
+    assert kept.n_estimators == SMALL["n_estimators"]
+    fresh = load_or_train(1, 0, progress=False)  # the cache: other settings than the defaults, so trained again
+    assert fresh.settings() == NetLoadForecaster(1, seed=0).settings()
+    assert NetLoadForecaster.load(cached).settings() == fresh.settings()
+    stamp = cached.stat().st_mtime_ns
+    assert load_or_train(1, 0, progress=False).settings() == fresh.settings() and cached.stat().st_mtime_ns == stamp
+
 # ------------------------------------------------------------------- history
 def test_history_errors_name_the_field():
     history = History(2, EXOGENOUS_COLUMNS, window=4)
@@ -273,3 +289,12 @@ def test_perfect_forecaster_returns_the_real_future_and_wraps():
     perfect = PerfectForecaster(net)
     np.testing.assert_array_equal(perfect.forecast(100, 24), net[100:124].T)
     np.testing.assert_array_equal(perfect.forecast(8750, 24), np.concatenate([net[8750:], net[:14]]).T)
+
+
+@pytest.mark.parametrize("args, message", [(["--trees", "0", "--model", "m.pkl"], "--trees: must be >= 1"),
+                                           (["--trees", "5"], "--trees needs --model")])
+def test_ems_train_refuses_a_bad_tree_count_before_training(tmp_path, args, message):
+    from conftest import ems
+
+    proc = ems("train", *args, check=False, timeout=120)
+    assert proc.returncode == 2 and message in proc.stderr

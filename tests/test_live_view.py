@@ -36,15 +36,19 @@ def connect(port, deadline):
 def test_a_foxglove_client_watches_the_run(tmp_path):
     port = free_port()
     run = subprocess.Popen([sys.executable, "-m", "ems_bringup.cli", "run", "--out", str(tmp_path / "run"), "--quiet",
-                            "--set", "forecast=perfect", "--set", "start_step=500", "--set", "hours=200",
+                            "--set", "forecast=perfect", "--set", "start_step=500", "--set", "hours=300",
                             "--live", str(port), "--rate", "10"],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=dict(os.environ))
     try:
         ws = connect(port, time.monotonic() + 60)
-        channels, plans = {}, []
+        channels, plans, stopped = {}, [], None
         deadline = time.monotonic() + 90
-        while len(plans) < 3 and time.monotonic() < deadline:  # the run lasts ~20 s at 10 h/s
-            frame = ws.recv()
+        while len(plans) < 3 and time.monotonic() < deadline:  # the run lasts ~30 s at 10 h/s
+            try:
+                frame = ws.recv()
+            except (websocket.WebSocketException, OSError) as exc:  # e.g. the run ended: reported below
+                stopped = f"{type(exc).__name__}: {exc}"
+                break
             if isinstance(frame, str):
                 msg = json.loads(frame)
                 if msg.get("op") == "advertise":
@@ -61,6 +65,7 @@ def test_a_foxglove_client_watches_the_run(tmp_path):
     finally:
         _, err = run.communicate(timeout=120)
     assert run.returncode == 0, err
+    assert len(plans) >= 3, f"{len(plans)} plans before the socket stopped ({stopped}); ems said:\n{err[-3000:]}"
     assert {"/clock", "/ems/observation", "/ems/forecast", "/ems/plan", "/ems/metrics"} <= set(channels)
     plan = channels["/ems/plan"]
     assert plan["encoding"] == "cdr" and plan["schemaName"] == "ems_msgs/msg/BatteryPlan"

@@ -249,9 +249,16 @@ def _train(args) -> int:
     from ems_forecaster.factory import default_model_path
     from ems_forecaster.training import evaluate, train_from_phase
 
+    if args.trees is not None and args.trees < 1:
+        print("ems train: --trees: must be >= 1", file=sys.stderr)
+        return 2
+    if args.trees is not None and not args.model:
+        print("ems train: --trees needs --model (the cache holds the default settings only)", file=sys.stderr)
+        return 2
     path = pathlib.Path(args.model) if args.model else default_model_path(args.leads, args.seed)
     path.parent.mkdir(parents=True, exist_ok=True)
-    model = train_from_phase("1", n_leads=args.leads, seed=args.seed, path=path, progress=True)
+    options = {} if args.trees is None else {"n_estimators": args.trees}
+    model = train_from_phase("1", n_leads=args.leads, seed=args.seed, path=path, progress=True, **options)
     report = evaluate(model, phase="3")
     print(json.dumps({"model": str(path), "phase3": report}, default=float))
     return 0
@@ -314,6 +321,7 @@ def main(argv=None) -> int:
     train.add_argument("--leads", type=int, default=24)
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--model", help="where to save it (default: the cache that `ems run` uses)")
+    train.add_argument("--trees", type=int, help="LightGBM trees per lead (default: the model's, 600)")
     train.set_defaults(func=_train)
     args = parser.parse_args(argv)
     try:

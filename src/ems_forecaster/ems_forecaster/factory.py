@@ -15,14 +15,19 @@ def default_model_path(n_leads: int, seed: int) -> pathlib.Path:
 
 
 def load_or_train(n_leads: int, seed: int, path: str | os.PathLike | None = None, progress: bool = True):
-    """The trained global model (buildings 1-5), trained and saved first if missing."""
+    """The trained global model (buildings 1-5), trained and saved first if missing.
+
+    A model given by ``path`` is used as it is (if it has the leads); the cached default model is
+    trained again when its settings are not the current defaults (e.g. after an upgrade)."""
     from .model import NetLoadForecaster
     from .training import train_from_phase
 
+    explicit = path is not None
     path = model_path(n_leads, seed, path)
     if path.exists():
         model = NetLoadForecaster.load(path)
-        if model.n_leads >= n_leads:
+        current = explicit or model.settings() == NetLoadForecaster(model.n_leads, seed=seed).settings()
+        if model.n_leads >= n_leads and current:
             return model
     path.parent.mkdir(parents=True, exist_ok=True)
     return train_from_phase("1", n_leads=n_leads, seed=seed, path=path, progress=progress)
@@ -43,8 +48,9 @@ def prepare(params: dict, progress: bool = True) -> str:
         return ""
     n_leads = int(params["horizon"]) + int(params["v_f"]) - 1
     seed = int(params.get("seed", 0))
-    path = model_path(n_leads, seed, params.get("model_path") or None)
-    model = load_or_train(n_leads, seed, path, progress)
+    given = params.get("model_path") or None
+    path = model_path(n_leads, seed, given)
+    model = load_or_train(n_leads, seed, given, progress)
     if params.get("forecast") == "scenarios" and params.get("generator") == "residual_trajectories":
         from .scenarios import load_or_fit_library
 
@@ -89,8 +95,8 @@ def make_forecast_service(params: dict, progress: bool = True):
                                make_generator("perfect", n_scenarios, seed))
     from .online import OnlineForecaster
 
-    path = model_path(n_leads, seed, params.get("model_path") or None)
-    model = load_or_train(n_leads, seed, path, progress)  # as `prepare`: cached, trained only if missing
+    given = params.get("model_path") or None
+    model = load_or_train(n_leads, seed, given, progress)  # as `prepare`: cached, trained only if missing
     forecaster = OnlineForecaster(model)
     if mode == "point":
         return ForecastService(forecaster, v_f, horizon, first_step, "lgbm+linear/point", revision_blend=blend)
@@ -98,7 +104,7 @@ def make_forecast_service(params: dict, progress: bool = True):
     if generator_name == "residual_trajectories":
         from .scenarios import load_or_fit_library
 
-        library = load_or_fit_library(model, path, progress)
+        library = load_or_fit_library(model, model_path(n_leads, seed, given), progress)
     generator = make_generator(generator_name, n_scenarios, seed, library)
     return ForecastService(forecaster, v_f, horizon, first_step, f"lgbm+linear/{generator_name}",
                            generator, forecaster.level if library is not None else None, blend)

@@ -165,11 +165,15 @@ class NetLoadForecaster:
     with the same seed and data give identical predictions. Prediction runs single-threaded: online
     calls predict a handful of rows, where thread start-up would dominate. Training defaults to one
     thread too: the result depends on the thread count (so it is fixed), and OpenMP's busy-waiting made
-    2-thread training many times slower whenever another process shared the 2 cores. 150 trees per lead
-    keep an online 24-lead forecast near 3.5 ms (300 trees: 6.8 ms for 0.004 kWh lower lead-1 MAE).
+    2-thread training many times slower whenever another process shared the 2 cores.
+
+    Trees per lead (``n_estimators``) were chosen on phase 2 (buildings 6-10: neither the training
+    buildings nor the reported ones), closed loop, full year, v = 1, with switching costs: 150 / 400 /
+    600 / 1000 trees scored 0.80767 / 0.80727 / 0.80701 / 0.80693, at 3.6 / 6.1 / 8.1 / 13.7 ms per
+    online 24-lead forecast. 600 keeps most of the gain at a little over twice the time of 150.
     """
 
-    def __init__(self, n_leads: int, seed: int = 0, n_estimators: int = 150, learning_rate: float = 0.1,
+    def __init__(self, n_leads: int, seed: int = 0, n_estimators: int = 600, learning_rate: float = 0.1,
                  num_leaves: int = 31, min_data_in_leaf: int = 50, feature_fraction: float = 0.8,
                  num_threads: int = 1, adapt_step: float = ADAPT_STEP_KWH,
                  adapt_kind: str = ADAPT_KIND, ar_lags: int = AR_LAGS, ar_forget: float = AR_FORGET):
@@ -219,6 +223,13 @@ class NetLoadForecaster:
             self.boosters.append(lgb.Booster(model_str=booster.model_to_string()))
             self.linear.append(LinearModel.fit(x, y))
         return self
+
+    def settings(self) -> dict:
+        """Everything that decides what a fit learns (not the learned trees): equal settings and
+        data give the same model, so a cached model with other settings is stale."""
+        return {"n_leads": self.n_leads, "seed": self.seed, "params": self.params,
+                "n_estimators": self.n_estimators, "adapt_step": self.adapt_step,
+                "adapt_kind": self.adapt_kind, "ar_lags": self.ar_lags, "ar_forget": self.ar_forget}
 
     def unfitted_copy(self) -> "NetLoadForecaster":
         """A new, untrained model with the same settings (for cross-fitting)."""
@@ -319,14 +330,7 @@ class NetLoadForecaster:
         self._require_fitted()
         state = {
             "format": _FORMAT,
-            "n_leads": self.n_leads,
-            "seed": self.seed,
-            "params": self.params,
-            "n_estimators": self.n_estimators,
-            "adapt_step": self.adapt_step,
-            "adapt_kind": self.adapt_kind,
-            "ar_lags": self.ar_lags,
-            "ar_forget": self.ar_forget,
+            **self.settings(),
             "exogenous_names": self.exogenous_names,
             "boosters": [b.model_to_string() for b in self.boosters],
             "linear": [m.state() for m in self.linear],
