@@ -233,7 +233,6 @@ def test_train_and_evaluate_on_phases(tmp_path):
     assert 0 < report["mae"] < 1.0 and report["n_origins"] == 8760 - WINDOW
 
 
-
 def test_a_stale_cached_model_is_retrained_and_a_given_one_is_kept(tmp_path, monkeypatch):
     from ems_forecaster.factory import default_model_path, load_or_train
 
@@ -248,6 +247,7 @@ def test_a_stale_cached_model_is_retrained_and_a_given_one_is_kept(tmp_path, mon
     assert NetLoadForecaster.load(cached).settings() == fresh.settings()
     stamp = cached.stat().st_mtime_ns
     assert load_or_train(1, 0, progress=False).settings() == fresh.settings() and cached.stat().st_mtime_ns == stamp
+
 
 # ------------------------------------------------------------------- history
 def test_history_errors_name_the_field():
@@ -291,10 +291,11 @@ def test_perfect_forecaster_returns_the_real_future_and_wraps():
     np.testing.assert_array_equal(perfect.forecast(8750, 24), np.concatenate([net[8750:], net[:14]]).T)
 
 
-@pytest.mark.parametrize("args, message", [(["--trees", "0", "--model", "m.pkl"], "--trees: must be >= 1"),
+@pytest.mark.parametrize("args, message", [(["--trees", "0", "--model"], "--trees: must be >= 1"),
                                            (["--trees", "5"], "--trees needs --model")])
 def test_ems_train_refuses_a_bad_tree_count_before_training(tmp_path, args, message):
     from conftest import ems
 
-    proc = ems("train", *args, check=False, timeout=120)
-    assert proc.returncode == 2 and message in proc.stderr
+    model = tmp_path / "m.pkl"
+    proc = ems("train", *args, *([str(model)] if args[-1] == "--model" else []), check=False, timeout=120)
+    assert proc.returncode == 2 and message in proc.stderr and not model.exists()
