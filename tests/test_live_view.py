@@ -26,7 +26,7 @@ def free_port() -> int:
 def connect(port, deadline):
     while True:
         try:
-            return websocket.create_connection(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"], timeout=30)
+            return websocket.create_connection(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"], timeout=2)
         except OSError:
             if time.monotonic() > deadline:
                 raise
@@ -42,10 +42,17 @@ def test_a_foxglove_client_watches_the_run(tmp_path):
     try:
         ws = connect(port, time.monotonic() + 60)
         channels, plans, stopped = {}, [], None
-        deadline = time.monotonic() + 90
-        while len(plans) < 3 and time.monotonic() < deadline:  # the run lasts ~30 s at 10 h/s
+        # The server is up before the other nodes are: the first plan can take tens of seconds on a
+        # loaded machine, so a quiet socket is waited on until the run ends or the deadline passes.
+        deadline = time.monotonic() + 180
+        while len(plans) < 3 and time.monotonic() < deadline:  # the run itself lasts ~30 s at 10 h/s
             try:
                 frame = ws.recv()
+            except websocket.WebSocketTimeoutException:
+                if run.poll() is not None:
+                    stopped = f"ems exited with {run.returncode} after {len(channels)} channels"
+                    break
+                continue
             except (websocket.WebSocketException, OSError) as exc:  # e.g. the run ended: reported below
                 stopped = f"{type(exc).__name__}: {exc}"
                 break
