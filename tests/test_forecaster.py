@@ -226,6 +226,22 @@ def test_same_seed_gives_identical_predictions(model, test_data):
     np.testing.assert_array_equal(again.predict_origins(*test_data, origins), model.predict_origins(*test_data, origins))
 
 
+def test_a_model_cut_to_fewer_leads_is_the_model_trained_for_them(model, test_data):
+    data = load_phase("1", ["1", "2"])
+    two = NetLoadForecaster(2, seed=0, **SMALL).fit(
+        data.non_shiftable_load_kwh[:TRAIN_ROWS], data.solar_generation_kwh[:TRAIN_ROWS],
+        data.exogenous[:TRAIN_ROWS], EXOGENOUS_COLUMNS, progress=False)
+    cut = model.truncated(2)
+    assert cut.settings() == two.settings() and model.n_leads == N_LEADS
+    origins = np.arange(WINDOW, TEST_ROWS, 7)
+    np.testing.assert_array_equal(cut.predict_origins(*test_data, origins), two.predict_origins(*test_data, origins))
+    online_cut, online_two = _run_online(cut, test_data, 300), _run_online(two, test_data, 300)
+    np.testing.assert_array_equal(online_cut.forecast(300, 2), online_two.forecast(300, 2))
+    for bad in (0, N_LEADS + 1):
+        with pytest.raises(ValueError, match="n_leads"):
+            model.truncated(bad)
+
+
 def test_train_and_evaluate_on_phases(tmp_path):
     model = train_from_phase("1", ["1"], n_leads=1, seed=0, path=tmp_path / "m.pkl", progress=False, **SMALL)
     report = evaluate(NetLoadForecaster.load(tmp_path / "m.pkl"), "3", ["11", "12"])
@@ -247,6 +263,23 @@ def test_a_stale_cached_model_is_retrained_and_a_given_one_is_kept(tmp_path, mon
     assert NetLoadForecaster.load(cached).settings() == fresh.settings()
     stamp = cached.stat().st_mtime_ns
     assert load_or_train(1, 0, progress=False).settings() == fresh.settings() and cached.stat().st_mtime_ns == stamp
+
+
+def test_a_missing_cached_model_is_cut_from_one_with_more_leads(tmp_path, monkeypatch, test_data):
+    from ems_forecaster import training
+    from ems_forecaster.factory import default_model_path, load_or_train
+
+    monkeypatch.setenv("EMS_MODEL_DIR", str(tmp_path))
+    train_from_phase("1", ["1"], n_leads=3, seed=0, path=default_model_path(3, 0), progress=False, **SMALL)
+    larger = train_from_phase("1", ["1"], n_leads=5, seed=0, path=default_model_path(5, 0), progress=False,
+                              n_estimators=600)  # the default settings, one building to keep it short
+    monkeypatch.setattr(training, "train_from_phase", lambda *a, **k: pytest.fail("trained instead of cut"))
+    cut = load_or_train(2, 0, progress=False)  # leads 3: stale settings, skipped; leads 5: current, cut
+    assert cut.n_leads == 2 and cut.settings() == NetLoadForecaster(2, seed=0).settings()
+    saved = NetLoadForecaster.load(default_model_path(2, 0))
+    origins = np.arange(WINDOW, TEST_ROWS, 9)
+    np.testing.assert_array_equal(saved.predict_origins(*test_data, origins, adapt=False),
+                                  larger.predict_origins(*test_data, origins, 2, adapt=False))
 
 
 # ------------------------------------------------------------------- history

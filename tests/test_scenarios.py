@@ -99,10 +99,14 @@ def test_residual_trajectories_reject_bad_input():
         ResidualTrajectories(ResidualLibrary(np.array([5]), np.zeros((1, 1, 3))), 2).draw(5, np.zeros((1, 3)), np.ones(1))
 
 
-def test_library_is_cross_fitted_one_building_out(tmp_path):
+@pytest.fixture(scope="module")
+def two_lead_library():
+    return fit_residual_library(NetLoadForecaster(2, seed=0, **SMALL), phase="1", progress=False)
+
+
+def test_library_is_cross_fitted_one_building_out(tmp_path, two_lead_library):
     """Building k's trajectories come from a model trained on the other in-sample buildings only."""
-    model = NetLoadForecaster(2, seed=0, **SMALL)
-    lib = fit_residual_library(model, phase="1", progress=False)
+    lib = two_lead_library
     data = load_phase("1")
     assert lib.residuals.shape == (data.n_hours - 168 - 1, 5, 2)
     others = [b for b in data.building_ids if b != "Building_3"]
@@ -123,12 +127,27 @@ def test_library_is_cross_fitted_one_building_out(tmp_path):
     assert back.source == "abc"
 
 
+def test_a_shorter_library_is_cut_from_stored_folds_and_equals_a_fresh_fit(tmp_path, two_lead_library):
+    folds = tmp_path / "folds"
+    three = fit_residual_library(NetLoadForecaster(3, seed=0, **SMALL), phase="1", progress=False, folds=folds)
+    stored = sorted(folds.iterdir())
+    assert [p.name for p in stored] == [f"without_Building_{k}.pkl" for k in range(1, 6)]
+    stamps = [p.stat().st_mtime_ns for p in stored]
+    cut = fit_residual_library(NetLoadForecaster(2, seed=0, **SMALL), phase="1", progress=False, folds=folds)
+    assert [p.stat().st_mtime_ns for p in stored] == stamps  # nothing trained again
+    np.testing.assert_array_equal(cut.origins, two_lead_library.origins)
+    np.testing.assert_array_equal(cut.residuals, two_lead_library.residuals)  # bit for bit
+    assert three.residuals.shape[2] == 3
+    assert scenarios._stored_fold(NetLoadForecaster(2, seed=1, **SMALL), stored[0]) is None  # other settings
+    assert scenarios._stored_fold(NetLoadForecaster(4, seed=0, **SMALL), stored[0]) is None  # too few leads
+
+
 def test_library_is_refitted_for_a_changed_model(tmp_path, monkeypatch):
     model_file = tmp_path / "m.pkl"
     model_file.write_bytes(b"model one")
     fits = []
     monkeypatch.setattr(scenarios, "fit_residual_library",
-                        lambda model, progress=True: fits.append(1) or _synthetic_library(leads=4))
+                        lambda model, progress=True, folds=None: fits.append(1) or _synthetic_library(leads=4))
     model = NetLoadForecaster(4)
     first = load_or_fit_library(model, model_file, progress=False)
     assert len(fits) == 1 and first.source == model_digest(model_file)

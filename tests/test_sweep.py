@@ -84,6 +84,17 @@ def test_sweep_runs_on_dask_stores_cells_and_resumes(tmp_path, capsys):
     assert corr.count("|") == 8  # one column per metric (perfect forecasts: MAE constant, left blank)
 
 
+def test_models_are_prepared_per_recipe_the_most_leads_first():
+    from ems_bringup.sweep import preparation_plan
+
+    keys = [(24, 0, "", "point", "gaussian_proportional"), (35, 0, "", "scenarios", "gaussian_proportional"),
+            (30, 0, "", "scenarios", "residual_trajectories"), (35, 0, "", "scenarios", "residual_trajectories"),
+            (25, 1, "", "point", "gaussian_proportional"), (24, 0, "m.pkl", "point", "gaussian_proportional")]
+    assert preparation_plan(keys) == [
+        [keys[3], keys[1], keys[2], keys[0]],  # seed 0: 35 with its library, 35, 30, 24
+        [keys[4]], [keys[5]]]
+
+
 def test_correlation_table_hand_case():
     from ems_bringup.sweep import correlation_lines
 

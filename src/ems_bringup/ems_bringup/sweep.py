@@ -94,10 +94,12 @@ def run_cell(cfg: dict) -> dict:
                                 "no_battery": district.iloc[:, 1].to_numpy()}}
 
 
-def prepare_model(cfg: dict) -> str:
+def prepare_models(cfgs: list[dict]) -> list[str]:
+    """Train the models (and residual libraries) of one recipe, in the order given: the most leads
+    first, so the others are cut from it (and from its folds) instead of trained again."""
     from ems_forecaster.factory import prepare
 
-    return prepare(cfg, progress=False)
+    return [prepare(cfg, progress=False) for cfg in cfgs]
 
 
 def run_sweep(config_path, sets: dict, grids: dict[str, list[str]], out, scheduler: str | None = None,
@@ -126,11 +128,13 @@ def run_sweep(config_path, sets: dict, grids: dict[str, list[str]], out, schedul
             models = {}
             for _, _, cfg in pending:  # one training per distinct model, before any cell needs it
                 models.setdefault(_model_key(cfg), cfg)
-            model_futures = client.map(prepare_model, list(models.values()), pure=False)
+            recipes = preparation_plan(list(models))
+            model_futures = client.map(prepare_models, [[models[k] for k in keys] for keys in recipes], pure=False)
             for _ in tqdm(as_completed(model_futures), total=len(model_futures), desc="ems sweep: models",
-                          unit="model", disable=not progress):
+                          unit="recipe", disable=not progress):
                 pass
-            by_key = dict(zip(models, client.gather(model_futures)))
+            by_key = {key: path for keys, paths in zip(recipes, client.gather(model_futures))
+                      for key, path in zip(keys, paths)}
             futures = {}
             for cid, point, cfg in pending:
                 cfg = {**cfg, "model_path": by_key[_model_key(cfg)]}
@@ -161,6 +165,16 @@ def run_sweep(config_path, sets: dict, grids: dict[str, list[str]], out, schedul
     if failed:
         raise RuntimeError(f"{len(failed)} cell(s) failed (see {store}/*.error.txt): {', '.join(failed)}")
     return table
+
+
+def preparation_plan(keys: list[tuple]) -> list[list[tuple]]:
+    """Model keys (:func:`_model_key`) grouped by recipe (seed, model path), one preparation task
+    each, the most leads first and, at equal leads, one with a residual library first: the rest
+    of a recipe is then cut from that model and its folds."""
+    recipes: dict[tuple, list[tuple]] = {}
+    for key in sorted(keys, key=lambda k: (k[0], k[4] == "residual_trajectories"), reverse=True):
+        recipes.setdefault(key[1:3], []).append(key)
+    return list(recipes.values())
 
 
 def _model_key(cfg: dict) -> tuple:

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import os
 import pathlib
+import re
 
 from .service import ForecastService
 
@@ -18,7 +19,9 @@ def load_or_train(n_leads: int, seed: int, path: str | os.PathLike | None = None
     """The trained global model (buildings 1-5), trained and saved first if missing.
 
     A model given by ``path`` is used as it is (if it has the leads); the cached default model is
-    trained again when its settings are not the current defaults (e.g. after an upgrade)."""
+    trained again when its settings are not the current defaults (e.g. after an upgrade), or cut
+    from a current cached model with more leads (:meth:`NetLoadForecaster.truncated`: the same
+    model, without training it again)."""
     from .model import NetLoadForecaster
     from .training import train_from_phase
 
@@ -26,11 +29,33 @@ def load_or_train(n_leads: int, seed: int, path: str | os.PathLike | None = None
     path = model_path(n_leads, seed, path)
     if path.exists():
         model = NetLoadForecaster.load(path)
-        current = explicit or model.settings() == NetLoadForecaster(model.n_leads, seed=seed).settings()
-        if model.n_leads >= n_leads and current:
+        if model.n_leads >= n_leads and (explicit or _is_current(model)):
             return model
     path.parent.mkdir(parents=True, exist_ok=True)
+    if not explicit and (larger := _larger_cached_model(n_leads, seed)) is not None:
+        model = larger.truncated(n_leads)
+        model.save(path)
+        return model
     return train_from_phase("1", n_leads=n_leads, seed=seed, path=path, progress=progress)
+
+
+def _is_current(model) -> bool:
+    from .model import NetLoadForecaster
+
+    return model.settings() == NetLoadForecaster(model.n_leads, seed=model.seed).settings()
+
+
+def _larger_cached_model(n_leads: int, seed: int):
+    """The cached default model with the fewest leads above ``n_leads`` and current settings, or None."""
+    from .model import NetLoadForecaster
+
+    root = default_model_path(n_leads, seed).parent
+    found = (re.fullmatch(rf"forecaster_leads(\d+)_seed{int(seed)}\.pkl", p.name) for p in root.glob("forecaster_leads*.pkl"))
+    for leads in sorted(int(m.group(1)) for m in found if m and int(m.group(1)) > n_leads):
+        model = NetLoadForecaster.load(default_model_path(leads, seed))
+        if model.n_leads == leads and _is_current(model):
+            return model
+    return None
 
 
 def model_path(n_leads: int, seed: int, path: str | os.PathLike | None = None) -> pathlib.Path:

@@ -8,6 +8,8 @@ the in-memory model is exactly the one :meth:`NetLoadForecaster.save` writes and
 """
 from __future__ import annotations
 
+import os
+import pathlib
 import pickle
 from typing import Protocol
 
@@ -231,12 +233,31 @@ class NetLoadForecaster:
                 "n_estimators": self.n_estimators, "adapt_step": self.adapt_step,
                 "adapt_kind": self.adapt_kind, "ar_lags": self.ar_lags, "ar_forget": self.ar_forget}
 
+    @classmethod
+    def from_settings(cls, settings: dict) -> "NetLoadForecaster":
+        """An untrained model with these :meth:`settings`."""
+        model = cls(settings["n_leads"], seed=settings["seed"], n_estimators=settings["n_estimators"],
+                    adapt_step=settings["adapt_step"], adapt_kind=settings["adapt_kind"],
+                    ar_lags=settings["ar_lags"], ar_forget=settings["ar_forget"])
+        model.params = dict(settings["params"])
+        return model
+
     def unfitted_copy(self) -> "NetLoadForecaster":
         """A new, untrained model with the same settings (for cross-fitting)."""
-        copy = NetLoadForecaster(self.n_leads, seed=self.seed, adapt_step=self.adapt_step,
-                                 adapt_kind=self.adapt_kind, ar_lags=self.ar_lags, ar_forget=self.ar_forget)
-        copy.params, copy.n_estimators = dict(self.params), self.n_estimators
-        return copy
+        return self.from_settings(self.settings())
+
+    def truncated(self, n_leads: int) -> "NetLoadForecaster":
+        """This model for leads 1..n_leads only, identical to one trained for ``n_leads``: each lead's
+        booster and least squares are fitted on every origin whose target exists, whatever the lead
+        count, and the online corrections are sized by the lead count when a run starts. So one
+        training serves every shorter lead count (every v_F of a sweep)."""
+        self._require_fitted()
+        if not 1 <= int(n_leads) <= self.n_leads:
+            raise ValueError(f"n_leads: {n_leads} outside the model's 1..{self.n_leads}")
+        model = self.from_settings({**self.settings(), "n_leads": int(n_leads)})
+        model._set_builder(self.exogenous_names)
+        model.boosters, model.linear = self.boosters[:int(n_leads)], self.linear[:int(n_leads)]
+        return model
 
     # ------------------------------------------------------------ predict
     def predict_features(self, features: np.ndarray, leads) -> np.ndarray:
@@ -335,8 +356,11 @@ class NetLoadForecaster:
             "boosters": [b.model_to_string() for b in self.boosters],
             "linear": [m.state() for m in self.linear],
         }
-        with open(path, "wb") as f:
+        path = pathlib.Path(path)
+        partial = path.with_name(f".{path.name}.{os.getpid()}.partial")
+        with open(partial, "wb") as f:
             pickle.dump(state, f, protocol=pickle.HIGHEST_PROTOCOL)
+        os.replace(partial, path)  # readers (other sweep workers) never see half a model
 
     @classmethod
     def load(cls, path) -> "NetLoadForecaster":
@@ -344,12 +368,8 @@ class NetLoadForecaster:
             state = pickle.load(f)
         if state.get("format") != _FORMAT:
             raise ValueError(f"path: {path} is not a saved {_FORMAT} model")
-        model = cls(state["n_leads"], seed=state["seed"])
-        model.params, model.n_estimators = state["params"], state["n_estimators"]
-        model.adapt_step = float(state.get("adapt_step", ADAPT_STEP_KWH))
-        model.adapt_kind = str(state.get("adapt_kind", ADAPT_KIND))
-        model.ar_lags = int(state.get("ar_lags", AR_LAGS))
-        model.ar_forget = float(state.get("ar_forget", AR_FORGET))
+        defaults = cls(state["n_leads"], seed=state["seed"]).settings()  # for files saved before a setting existed
+        model = cls.from_settings({**defaults, **{k: state[k] for k in defaults if k in state}})
         model._set_builder(state["exogenous_names"])
         model.boosters = [lgb.Booster(model_str=s) for s in state["boosters"]]
         model.linear = [LinearModel(**s) for s in state["linear"]]

@@ -19,6 +19,7 @@ on the seed and the origin, never on how many forecasts came before (graph == in
 from __future__ import annotations
 
 import hashlib
+import json
 import pathlib
 
 import numpy as np
@@ -127,12 +128,15 @@ def make_generator(name: str, n_scenarios: int, seed: int = 0, library: Residual
     raise ValueError(f"generator: unknown {name!r}; choose one of {', '.join(GENERATORS)}")
 
 
-def fit_residual_library(model, phase: str = "1", progress: bool = True) -> ResidualLibrary:
+def fit_residual_library(model, phase: str = "1", progress: bool = True, folds=None) -> ResidualLibrary:
     """Cross-fit the in-sample error trajectories of ``model``'s recipe, one building out at a time.
 
     For each in-sample building k a model with ``model``'s settings is trained on the others and
     run (online corrections included, exactly as the online forecaster) on k alone, so each
-    trajectory is an out-of-building error, as the forecaster makes on new buildings.
+    trajectory is an out-of-building error, as the forecaster makes on new buildings. ``folds``: a
+    folder where those fold models are kept and looked up; one with more leads is cut to
+    ``model``'s (the same model, see :meth:`NetLoadForecaster.truncated`), so the libraries of every
+    lead count of a sweep share one cross-fitting.
     """
     from ems_sim.dataset import EXOGENOUS_COLUMNS, load_phase
 
@@ -145,13 +149,39 @@ def fit_residual_library(model, phase: str = "1", progress: bool = True) -> Resi
     out = np.empty((origins.size, n_buildings, leads))
     level = load_level(load, origins)  # [O, B]
     for k in tqdm(range(n_buildings), desc="residual library (building out)", disable=not progress):
-        others = [b for b in range(n_buildings) if b != k]
-        fold = model.unfitted_copy().fit(load[:, others], solar[:, others], exog, EXOGENOUS_COLUMNS,
-                                         progress=False)
+        stored = pathlib.Path(folds) / f"without_{data.building_ids[k]}.pkl" if folds else None
+        fold = _stored_fold(model, stored)
+        if fold is None:
+            others = [b for b in range(n_buildings) if b != k]
+            fold = model.unfitted_copy().fit(load[:, others], solar[:, others], exog, EXOGENOUS_COLUMNS,
+                                             progress=False)
+            if stored is not None:
+                stored.parent.mkdir(parents=True, exist_ok=True)
+                fold.save(stored)
         forecast = fold.predict_origins(load[:, [k]], solar[:, [k]], exog, origins, leads)[:, 0]
         actual = net[origins[:, None] + np.arange(leads), k]
         out[:, k] = (actual - forecast) / level[:, k, None]
     return ResidualLibrary(origins, out)
+
+
+def _stored_fold(model, path):
+    """The fold model at ``path`` cut to ``model``'s leads, if it has them and ``model``'s settings."""
+    from .model import NetLoadForecaster
+
+    if path is None or not path.exists():
+        return None
+    fold = NetLoadForecaster.load(path)
+    if fold.n_leads < model.n_leads or {**fold.settings(), "n_leads": model.n_leads} != model.settings():
+        return None
+    return fold.truncated(model.n_leads)
+
+
+def folds_path(model, model_path, phase: str = "1") -> pathlib.Path:
+    """Where the cross-fitting folds of ``model``'s recipe are kept beside its file: one folder per
+    phase and settings (the lead count aside), shared by every lead count."""
+    recipe = {k: v for k, v in model.settings().items() if k != "n_leads"}
+    digest = hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:12]
+    return pathlib.Path(model_path).parent / "residual_folds" / f"phase{phase}_{digest}"
 
 
 def residual_library_path(model_path) -> pathlib.Path:
@@ -172,7 +202,7 @@ def load_or_fit_library(model, model_path, progress: bool = True) -> ResidualLib
         library = ResidualLibrary.load(path)
         if library.source == digest and library.n_leads >= model.n_leads:
             return library
-    library = fit_residual_library(model, progress=progress)
+    library = fit_residual_library(model, progress=progress, folds=folds_path(model, model_path))
     library.source = digest
     library.save(path)
     return library
