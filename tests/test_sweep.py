@@ -116,3 +116,15 @@ def test_forecast_metrics_figure_of_a_diagonal(tmp_path):
     assert plot_forecast_metrics(table, ["v", "switching_costs"], tmp_path / "f.png")
     assert (tmp_path / "f.png").stat().st_size > 10_000
     assert not plot_forecast_metrics(table, ["v_f", "v_o"], tmp_path / "g.png")
+
+
+def test_scores_figure_of_a_row_and_none_without_a_commitment_axis(tmp_path):
+    from ems_bringup.sweep import plot_sweep
+
+    table = pd.DataFrame({"v_o": [1, 2, 3] * 2, "forecast": ["point"] * 3 + ["scenarios"] * 3,
+                          "study_score": [0.89, 0.885, 0.88, 0.88, 0.87, 0.865], "mae": [0.54] * 6,
+                          "mac_v": [0.015] * 6})
+    plot_sweep(table, ["v_o", "forecast"], tmp_path / "row.png")  # e.g. the row v_F = 12
+    assert (tmp_path / "row.png").stat().st_size > 10_000
+    plot_sweep(table.drop(columns="v_o"), ["forecast"], tmp_path / "none.png")
+    assert not (tmp_path / "none.png").exists()

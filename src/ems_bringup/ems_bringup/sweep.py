@@ -261,9 +261,14 @@ def _markdown_grid(grid: pd.DataFrame, corner: str) -> list[str]:
     return lines
 
 
+COMMITMENT_AXES = {"v": "commitment v = v_F = v_O (h)", "v_o": "re-optimisation period v_O (h)",
+                   "v_f": "forecast revision period v_F (h)"}
+
+
 def plot_sweep(table: pd.DataFrame, grid_keys: list[str], path: pathlib.Path) -> None:
-    """scores.png: the score against v (a diagonal sweep, one line per setting, with MAE and MAC_V
-    beside it) or a v_F x v_O heatmap per panel."""
+    """scores.png: the score against the one commitment axis swept (v on a diagonal, or v_O or v_F
+    alone, e.g. a row v_F = 12: one line per setting, with MAE and MAC_V beside it) or a
+    v_F x v_O heatmap per panel."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -278,15 +283,17 @@ def plot_sweep(table: pd.DataFrame, grid_keys: list[str], path: pathlib.Path) ->
         values = values if isinstance(values, tuple) else (values,)
         return ", ".join(f"{k}={v}" for k, v in zip(panel_keys, values)) or "score"
 
-    if "v" in grid_keys:
+    axes_swept = [k for k in COMMITMENT_AXES if k in grid_keys]
+    if len(axes_swept) == 1:
+        axis = axes_swept[0]
         fig, axes = plt.subplots(1, 3, figsize=(15, 4.5), constrained_layout=True)
         for values, panel in groups:
-            panel = panel.sort_values("v")
+            panel = panel.sort_values(axis)
             for ax, metric in zip(axes, ("study_score", "mae", "mac_v")):
-                ax.plot(panel["v"], panel[metric], marker="o", label=name(values))
+                ax.plot(panel[axis], panel[metric], marker="o", label=name(values))
         for ax, title in zip(axes, ("score (lower is better)", "MAE of the effective forecast (kWh)",
                                     "MAC_V: vertical change (kWh)")):
-            ax.set(title=title, xlabel="commitment v = v_F = v_O (h)", xticks=sorted(table["v"].unique()))
+            ax.set(title=title, xlabel=COMMITMENT_AXES[axis], xticks=sorted(table[axis].unique()))
         axes[0].legend(fontsize=8)
     elif {"v_f", "v_o"} <= set(grid_keys):
         fig, axes = plt.subplots(1, len(groups), figsize=(5.5 * len(groups), 4.5), constrained_layout=True,
