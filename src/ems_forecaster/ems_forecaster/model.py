@@ -233,6 +233,10 @@ class NetLoadForecaster:
                 "n_estimators": self.n_estimators, "adapt_step": self.adapt_step,
                 "adapt_kind": self.adapt_kind, "ar_lags": self.ar_lags, "ar_forget": self.ar_forget}
 
+    def recipe(self) -> dict:
+        """The settings but the lead count: models of one recipe are cuts of each other (:meth:`truncated`)."""
+        return {k: v for k, v in self.settings().items() if k != "n_leads"}
+
     @classmethod
     def from_settings(cls, settings: dict) -> "NetLoadForecaster":
         """An untrained model with these :meth:`settings`."""

@@ -171,7 +171,7 @@ def _stored_fold(model, path):
     if path is None or not path.exists():
         return None
     fold = NetLoadForecaster.load(path)
-    if fold.n_leads < model.n_leads or {**fold.settings(), "n_leads": model.n_leads} != model.settings():
+    if fold.n_leads < model.n_leads or fold.recipe() != model.recipe():
         return None
     return fold.truncated(model.n_leads)
 
@@ -179,8 +179,7 @@ def _stored_fold(model, path):
 def folds_path(model, model_path, phase: str = "1") -> pathlib.Path:
     """Where the cross-fitting folds of ``model``'s recipe are kept beside its file: one folder per
     phase and settings (the lead count aside), shared by every lead count."""
-    recipe = {k: v for k, v in model.settings().items() if k != "n_leads"}
-    digest = hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:12]
+    digest = hashlib.sha256(json.dumps(model.recipe(), sort_keys=True).encode()).hexdigest()[:12]
     return pathlib.Path(model_path).parent / "residual_folds" / f"phase{phase}_{digest}"
 
 
