@@ -12,6 +12,7 @@ default choice of method and with its interior point method (timing only linprog
 ms per solve, the ratio to the faster HiGHS method, the largest objective gap, and the run's own
 closed-loop wall time and solver share from its kpis.json.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -25,11 +26,10 @@ import scipy.optimize
 from rosbags.rosbag2 import Reader
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "tests"))
-from reference_lp import build_reference_lp  # noqa: E402
-
 from ems_optimizer.factory import DEFAULT_MODEL_EFFICIENCY, SWITCHING_WEIGHT  # noqa: E402
 from ems_optimizer.fhc import FhcProblem  # noqa: E402
 from ems_sim.bag import ems_typestore  # noqa: E402
+from reference_lp import build_reference_lp  # noqa: E402
 
 
 def instances_from_bag(bag: pathlib.Path, count: int, horizon: int = 24):
@@ -49,18 +49,26 @@ def instances_from_bag(bag: pathlib.Path, count: int, horizon: int = 24):
     for k in picked:
         o, f = obs[k], fcs[k]
         n, b = f.n_scenarios, len(f.building_ids)
-        out.append(dict(
-            soc0=np.asarray(o.soc_kwh), capacity=np.asarray(o.capacity_kwh),
-            nominal_power=np.asarray(o.nominal_power_kw), efficiency=np.full(b, DEFAULT_MODEL_EFFICIENCY),
-            forecast=np.asarray(f.scenarios).reshape(n, b, f.horizon)[:, :, :horizon],
-            weights=np.asarray(f.weights), price=np.asarray(o.price_per_kwh)[:horizon],
-            carbon=np.asarray(o.carbon_kg_per_kwh)[:horizon],
-            prev_district_net=float(np.sum(o.net_consumption_kwh))))
+        out.append(
+            dict(
+                soc0=np.asarray(o.soc_kwh),
+                capacity=np.asarray(o.capacity_kwh),
+                nominal_power=np.asarray(o.nominal_power_kw),
+                efficiency=np.full(b, DEFAULT_MODEL_EFFICIENCY),
+                forecast=np.asarray(f.scenarios).reshape(n, b, f.horizon)[:, :, :horizon],
+                weights=np.asarray(f.weights),
+                price=np.asarray(o.price_per_kwh)[:horizon],
+                carbon=np.asarray(o.carbon_kg_per_kwh)[:horizon],
+                prev_district_net=float(np.sum(o.net_consumption_kwh)),
+            )
+        )
     return out
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--run", default="runs/main", help="a run folder with bag/")
     parser.add_argument("--instances", type=int, default=30)
     parser.add_argument("--solvers", default="ipopt,piqp")
@@ -72,9 +80,19 @@ def main() -> None:
     for method in ("highs", "highs-ipm"):
         ms, obj = [], []
         for inst in insts:
-            lp = build_reference_lp(inst["soc0"], inst["capacity"], inst["nominal_power"], inst["efficiency"],
-                                    inst["forecast"], inst["weights"], inst["price"], inst["carbon"],
-                                    inst["prev_district_net"], SWITCHING_WEIGHT, True)
+            lp = build_reference_lp(
+                inst["soc0"],
+                inst["capacity"],
+                inst["nominal_power"],
+                inst["efficiency"],
+                inst["forecast"],
+                inst["weights"],
+                inst["price"],
+                inst["carbon"],
+                inst["prev_district_net"],
+                SWITCHING_WEIGHT,
+                True,
+            )
             t0 = time.perf_counter()
             res = scipy.optimize.linprog(**lp, method=method)
             ms.append(1e3 * (time.perf_counter() - t0))
@@ -85,8 +103,11 @@ def main() -> None:
     print(f"{len(insts)} instances from {args.run}: B={b}, H={h}, N={n}, with switching costs")
     print(f"{'solver':12} {'median ms':>10} {'p90 ms':>9} {'vs HiGHS':>9} {'max rel gap':>12}")
     for method, (ms, _) in refs.items():
-        print(f"{method:12} {np.median(ms):10.2f} {np.percentile(ms, 90):9.2f} "
-              f"{np.median(highs_ms) / np.median(ms):8.2f}x {'(reference)' if method == best else '':>12}")
+        print(
+            f"{method:12} {np.median(ms):10.2f} {np.percentile(ms, 90):9.2f} "
+            f"{np.median(highs_ms) / np.median(ms):8.2f}x "
+            f"{'(reference)' if method == best else '':>12}"
+        )
     for solver in args.solvers.split(","):
         problem = FhcProblem(b, h, n, SWITCHING_WEIGHT, solver=solver)
         ms, gaps = [], []
@@ -95,13 +116,20 @@ def main() -> None:
             ms.append(1e3 * sol.solve_time_s)
             gaps.append(abs(sol.objective - ref) / max(abs(ref), 1e-12))
         speedup = np.median(highs_ms) / np.median(ms)
-        print(f"{solver:12} {np.median(ms):10.2f} {np.percentile(ms, 90):9.2f} {speedup:8.2f}x {max(gaps):12.2e}")
+        print(
+            f"{solver:12} {np.median(ms):10.2f} {np.percentile(ms, 90):9.2f} "
+            f"{speedup:8.2f}x {max(gaps):12.2e}"
+        )
     kpis = pathlib.Path(args.run) / "kpis.json"
     if kpis.exists():
         run = json.loads(kpis.read_text())
         t = run["timings"]
-        solver = (f", solver {t['solve_s']:.0f} s ({100 * t['solve_s'] / t['wall_s']:.0f} %) over "
-                  f"{t['n_solves']} solves" if "solve_s" in t else "")
+        solver = (
+            f", solver {t['solve_s']:.0f} s ({100 * t['solve_s'] / t['wall_s']:.0f} %) over "
+            f"{t['n_solves']} solves"
+            if "solve_s" in t
+            else ""
+        )
         print(f"closed loop of {args.run} ({run['mode']}): {t['wall_s']:.0f} s wall{solver}")
 
 

@@ -16,5 +16,5 @@
     solver: "piqp"
     seed: 0
     model_efficiency: 0.9110434
-    model_path: ""             # "": $EMS_MODEL_DIR/forecaster_leads<H+v_f-1>_seed<seed>.pkl, trained at first start if missing
+    model_path: ""             # "": $EMS_MODEL_DIR/forecaster_leads<H+v_f-1>_seed<seed>.model.zip, trained at first start if missing
     revision_blend: 0.0

@@ -5,6 +5,7 @@ targets name that prefix's Python and numpy include folders, and rosidl's genera
 ("Imported target ... includes non-existent path") until they point at this venv's own.
 Idempotent: a second run finds nothing to change.
 """
+
 import pathlib
 import sys
 import sysconfig
@@ -19,6 +20,7 @@ REPLACEMENTS = {
 
 
 def main() -> int:
+    """Rewrite the build prefix's include paths in every CMake file under the venv's share/."""
     share = pathlib.Path(sys.prefix) / "share"
     changed = 0
     for path in share.rglob("*.cmake"):

@@ -1,26 +1,39 @@
-"""The FHC problem of DESIGN.md section 5 written independently as an LP for scipy's HiGHS.
+"""The FHC problem of docs/design.md section 5 written independently as an LP for scipy's HiGHS.
 
 Shared by tests/test_fhc.py (optimum check) and benchmarks/bench_fhc.py (reference timing);
 it uses nothing of ems_optimizer.
 """
+
 import numpy as np
 import scipy.optimize
 import scipy.sparse
 
 
 def build_reference_lp(soc0, cap, power, eta, yhat, w, price, carbon, prev, lam, curve):
-    """The FHC LP (no epsilon) as matrices for linprog, built loop by loop from DESIGN.md section 5."""
+    """The FHC LP (no epsilon) as matrices for linprog,
+    built loop by loop from docs/design.md section 5."""
     N, B, H = yhat.shape
     n = {"c": B * H, "d": B * H, "s": B * H, "up": N * H, "ue": N * B * H, "ur": N * H}
     off = dict(zip(n, np.cumsum([0] + list(n.values()))))
     nx = sum(n.values())
 
-    def c(b, t): return off["c"] + b * H + t
-    def d(b, t): return off["d"] + b * H + t
-    def s(b, t): return off["s"] + b * H + t
-    def up(k, t): return off["up"] + k * H + t
-    def ue(k, b, t): return off["ue"] + (k * B + b) * H + t
-    def ur(k, t): return off["ur"] + k * H + t
+    def c(b, t):
+        return off["c"] + b * H + t
+
+    def d(b, t):
+        return off["d"] + b * H + t
+
+    def s(b, t):
+        return off["s"] + b * H + t
+
+    def up(k, t):
+        return off["up"] + k * H + t
+
+    def ue(k, b, t):
+        return off["ue"] + (k * B + b) * H + t
+
+    def ur(k, t):
+        return off["ur"] + k * H + t
 
     def nonzero(v):
         return v if abs(v) >= 1e-12 else 1.0
@@ -71,10 +84,14 @@ def build_reference_lp(soc0, cap, power, eta, yhat, w, price, carbon, prev, lam,
                         row[d(b, t - 1)] = sign
                 A_ub.append(row)
                 b_ub.append(-sign * (dist[t] - (dist[t - 1] if t else prev)))
-    bounds = ([(0, power[b]) for b in range(B) for _ in range(H)] * 2
-              + [(0, cap[b]) for b in range(B) for _ in range(H)]
-              + [(0, None)] * (n["up"] + n["ue"] + n["ur"]))
-    return dict(c=cost, A_ub=_sparse(A_ub, nx), b_ub=b_ub, A_eq=_sparse(A_eq, nx), b_eq=b_eq, bounds=bounds)
+    bounds = (
+        [(0, power[b]) for b in range(B) for _ in range(H)] * 2
+        + [(0, cap[b]) for b in range(B) for _ in range(H)]
+        + [(0, None)] * (n["up"] + n["ue"] + n["ur"])
+    )
+    return dict(
+        c=cost, A_ub=_sparse(A_ub, nx), b_ub=b_ub, A_eq=_sparse(A_eq, nx), b_eq=b_eq, bounds=bounds
+    )
 
 
 def reference_lp(*args) -> float:
@@ -89,5 +106,3 @@ def _sparse(rows, nx):
     j = [col for row in rows for col in row]
     v = [val for row in rows for val in row.values()]
     return scipy.sparse.csr_matrix((v, (i, j)), shape=(len(rows), nx))
-
-

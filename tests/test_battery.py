@@ -1,22 +1,38 @@
 """The battery port against CityLearn 1.8.0's own energy_model.Battery."""
+
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
-
 from citylearn.energy_model import Battery as CityLearnBattery
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
 from ems_sim.battery import Battery
 
 
 def _run_both(requests, capacity=6.4, power=5.0, loss=0.0):
-    ref = CityLearnBattery(capacity=capacity, nominal_power=power, capacity_loss_coefficient=1e-5,
-                           loss_coefficient=loss, efficiency=0.9)
+    ref = CityLearnBattery(
+        capacity=capacity,
+        nominal_power=power,
+        capacity_loss_coefficient=1e-5,
+        loss_coefficient=loss,
+        efficiency=0.9,
+    )
     ours = Battery(capacity, power, 0.9, 1e-5, loss)
     rows = []
     for e in requests:
         ref.charge(e)
         ref.next_time_step()
         applied = ours.charge(e)
-        rows.append((ref.soc[-1], ours.soc_kwh, ref.energy_balance[-1], applied, ref.capacity, ours.capacity_kwh))
+        rows.append(
+            (
+                ref.soc[-1],
+                ours.soc_kwh,
+                ref.energy_balance[-1],
+                applied,
+                ref.capacity,
+                ours.capacity_kwh,
+            )
+        )
     return np.array(rows)
 
 
@@ -31,8 +47,10 @@ def test_random_actions_match_citylearn(seed):
 
 
 @settings(max_examples=60, deadline=None)
-@given(st.lists(st.floats(-6, 6, allow_nan=False), min_size=1, max_size=60),
-       st.sampled_from([0.0, 0.006]))
+@given(
+    st.lists(st.floats(-6, 6, allow_nan=False), min_size=1, max_size=60),
+    st.sampled_from([0.0, 0.006]),
+)
 def test_property_matches_citylearn(requests, loss):
     rows = _run_both(requests, loss=loss)
     np.testing.assert_allclose(rows[:, 1], rows[:, 0], atol=1e-12)

@@ -1,10 +1,11 @@
 """Community core and plan book: the record, the first uncontrolled hour, fallbacks, bad input."""
+
 import numpy as np
 import pytest
 
-from ems_sim.community import Community, TIMESERIES_COLUMNS
+from ems_core.plans import Plan, PlanBook
+from ems_sim.community import TIMESERIES_COLUMNS, Community
 from ems_sim.dataset import DatasetError, load_phase
-from ems_sim.plan_book import Plan, PlanBook
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +40,9 @@ def test_first_hour_applies_nothing_and_record_is_consistent(phase3):
     assert list(ts.columns) == list(TIMESERIES_COLUMNS) and len(ts) == 10
     b11 = ts[ts.building_id == "Building_11"]
     np.testing.assert_allclose(
-        b11.net_consumption_kwh, b11.non_shiftable_load_kwh - b11.solar_generation_kwh + b11.battery_energy_kwh)
+        b11.net_consumption_kwh,
+        b11.non_shiftable_load_kwh - b11.solar_generation_kwh + b11.battery_energy_kwh,
+    )
     assert b11.soc_kwh.iloc[-1] > 0
     obs = com.observation(15)
     np.testing.assert_allclose(obs.soc_kwh, ts.groupby("building_id").soc_kwh.last().to_numpy())
@@ -74,4 +77,34 @@ def test_plan_book_says_why_a_replan_hour_lacks_its_plan():
     assert book.energy_with_reason(5, True, "optimal", 30.0)[1] == "plan"
     assert book.energy_with_reason(6, False, None, 30.0)[1].endswith("past its commitment")
     assert book.energy_with_reason(6, True, None, 2.5)[1].endswith("(no plan within 2.5 s)")
-    assert book.energy_with_reason(6, True, "Infeasible", 2.5)[1].endswith("(optimiser: Infeasible)")
+    assert book.energy_with_reason(6, True, "Infeasible", 2.5)[1].endswith(
+        "(optimiser: Infeasible)"
+    )
+
+
+def test_the_control_loop_waits_on_the_runs_schedule_and_not_for_plans_that_cannot_come():
+    """A resumed community (hour 1047 of a run that started at 1000, v_O = 3): the re-plan hours
+    stay 1001 + 3n (1049, 1052, ...); until it holds a plan every hour waits; a held plan for a
+    later hour means the optimiser planned the re-simulated hours already, so they wait for
+    nothing."""
+    from ems_core.schedule import ReplanSchedule
+    from ems_sim.community import Community
+    from ems_sim.dataset import load_phase
+    from ems_sim.loop import ControlLoop
+
+    com = Community(load_phase("3", ["11", "12"]), 1047, 30)
+    loop = ControlLoop(com, ReplanSchedule.for_run(1000, 3), 0.5, resumed=True)
+    assert [k for k in range(1047, 1056) if loop.needs_plan(k)] == [1049, 1052, 1055]
+    assert loop.awaits(1048, False) and loop.awaits(1049, False)  # nothing held yet
+    assert not loop.awaits(1049, True)
+    assert loop.take_plan(1052, 3, 4, "optimal", com.data.building_ids, [0.5] * 8) == "optimal"
+    assert not loop.awaits(1048, False) and not loop.awaits(1049, False)  # 1052's plan is held
+    assert loop.awaits(1052, False) and loop.awaits(1055, False)
+    assert loop.apply(1047, None) == "fallback: resumed after a restart, no battery energy"
+    assert loop.apply(1048, None) == "fallback: no plan covers this hour, 0 kWh"
+    assert loop.take_plan(1053, 3, 2, "optimal", ["x", "y"], [0.0] * 4).startswith(
+        "rejected plan: building_ids"
+    )
+    assert loop.apply(1049, "rejected plan: building_ids: x").endswith(
+        "(rejected plan: building_ids: x)"
+    )

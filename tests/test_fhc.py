@@ -1,4 +1,5 @@
 """FhcProblem against an independently written LP solved by scipy's HiGHS."""
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -42,7 +43,11 @@ def assert_feasible(sol, inst, curve, tol=1e-6):
         assert np.all(x >= -tol) and np.all(x <= limit + tol)
 
 
-CASES = [(seed, lam, curve) for seed in range(12) for lam, curve in [(0.0, True), (0.5, False), (0.5, True)]]
+CASES = [
+    (seed, lam, curve)
+    for seed in range(12)
+    for lam, curve in [(0.0, True), (0.5, False), (0.5, True)]
+]
 
 
 @pytest.mark.parametrize("seed,lam,curve", CASES)
@@ -56,9 +61,19 @@ def test_matches_reference_lp(seed, lam, curve, solver):
     sol = FhcProblem(B, H, N, switching_weight=lam, solver=solver, power_curve=curve).solve(**inst)
     assert sol.status == "optimal"
     assert sol.energy_kwh.shape == sol.soc_kwh.shape == (B, H)
-    ref = reference_lp(inst["soc0"], inst["capacity"], inst["nominal_power"], inst["efficiency"],
-                       inst["forecast"], inst["weights"], inst["price"], inst["carbon"],
-                       inst["prev_district_net"], lam, curve)
+    ref = reference_lp(
+        inst["soc0"],
+        inst["capacity"],
+        inst["nominal_power"],
+        inst["efficiency"],
+        inst["forecast"],
+        inst["weights"],
+        inst["price"],
+        inst["carbon"],
+        inst["prev_district_net"],
+        lam,
+        curve,
+    )
     assert sol.objective == pytest.approx(ref, rel=1e-6, abs=1e-9)
     assert_feasible(sol, inst, curve)
 
@@ -80,20 +95,23 @@ def _good_inputs():
     return random_instance(np.random.default_rng(0), 7, 24, 1)
 
 
-@pytest.mark.parametrize("field,value,message", [
-    ("forecast", np.zeros((1, 7, 23)), "forecast: expected shape (1, 7, 24), got (1, 7, 23)"),
-    ("price", np.zeros(25), "price: expected shape (24,)"),
-    ("soc0", np.zeros(6), "soc0: expected shape (7,)"),
-    ("weights", np.ones(2), "weights: expected shape (1,)"),
-    ("carbon", np.r_[np.nan, np.ones(23)], "carbon: non-finite"),
-    ("forecast", np.full((1, 7, 24), np.inf), "forecast: non-finite"),
-    ("prev_district_net", np.nan, "prev_district_net: non-finite"),
-    ("capacity", np.zeros(7), "capacity: expected values > 0"),
-    ("efficiency", np.full(7, 1.2), "efficiency: expected values in (0, 1]"),
-    ("weights", np.zeros(1), "weights: expected values > 0"),
-    ("price", np.r_[-0.1, np.ones(23)], "price: expected values >= 0"),
-    ("carbon", np.r_[-0.1, np.ones(23)], "carbon: expected values >= 0"),
-])
+@pytest.mark.parametrize(
+    "field,value,message",
+    [
+        ("forecast", np.zeros((1, 7, 23)), "forecast: expected shape (1, 7, 24), got (1, 7, 23)"),
+        ("price", np.zeros(25), "price: expected shape (24,)"),
+        ("soc0", np.zeros(6), "soc0: expected shape (7,)"),
+        ("weights", np.ones(2), "weights: expected shape (1,)"),
+        ("carbon", np.r_[np.nan, np.ones(23)], "carbon: non-finite"),
+        ("forecast", np.full((1, 7, 24), np.inf), "forecast: non-finite"),
+        ("prev_district_net", np.nan, "prev_district_net: non-finite"),
+        ("capacity", np.zeros(7), "capacity: expected values > 0"),
+        ("efficiency", np.full(7, 1.2), "efficiency: expected values in (0, 1]"),
+        ("weights", np.zeros(1), "weights: expected values > 0"),
+        ("price", np.r_[-0.1, np.ones(23)], "price: expected values >= 0"),
+        ("carbon", np.r_[-0.1, np.ones(23)], "carbon: expected values >= 0"),
+    ],
+)
 def test_invalid_input_names_the_field(field, value, message):
     problem = FhcProblem(7, 24, 1)
     with pytest.raises(ValueError) as err:
@@ -117,7 +135,8 @@ def test_solver_failure_is_reported_not_raised(monkeypatch):
 @settings(max_examples=100, deadline=None)
 @given(arrays(float, st.integers(1, 12), elements=st.floats(-10, 10)), st.data())
 def test_pwl_pieces_max_equals_the_weighted_sum(offsets, data):
-    """max_j (slope_j z + icpt_j) == sum_s w_s max(0, o_s + z) everywhere, with and without piece 0."""
+    """max_j (slope_j z + icpt_j) == sum_s w_s max(0, o_s + z) everywhere,
+    with and without piece 0."""
     n = offsets.size
     weights = data.draw(arrays(float, n, elements=st.floats(0, 5)))
     z = np.linspace(-15, 15, 301)
@@ -148,12 +167,24 @@ def test_full_scale_stochastic_instance_matches_reference_lp():
     B, H, N = 7, 24, 75
     inst = random_instance(rng, B, H, N)
     yhat = rng.uniform(-1.0, 3.0, (B, H))
-    inst["forecast"] = yhat * (1 + 0.4 * rng.standard_normal((N, B, H)))  # gaussian_proportional-like
+    inst["forecast"] = yhat * (
+        1 + 0.4 * rng.standard_normal((N, B, H))
+    )  # gaussian_proportional-like
     inst["weights"] = np.full(N, 1.0 / N)
     sol = FhcProblem(B, H, N, switching_weight=0.5, solver="piqp").solve(**inst)
     assert sol.status == "optimal"
-    ref = reference_lp(inst["soc0"], inst["capacity"], inst["nominal_power"], inst["efficiency"],
-                       inst["forecast"], inst["weights"], inst["price"], inst["carbon"],
-                       inst["prev_district_net"], 0.5, True)
+    ref = reference_lp(
+        inst["soc0"],
+        inst["capacity"],
+        inst["nominal_power"],
+        inst["efficiency"],
+        inst["forecast"],
+        inst["weights"],
+        inst["price"],
+        inst["carbon"],
+        inst["prev_district_net"],
+        0.5,
+        True,
+    )
     assert sol.objective == pytest.approx(ref, rel=1e-6)
     assert_feasible(sol, inst, True)

@@ -1,4 +1,5 @@
 """Figures: the run comparison and the calibration figure (drawn only for scenario runs)."""
+
 import numpy as np
 import pandas as pd
 
@@ -10,13 +11,20 @@ def _timeseries(hours=400, buildings=2, seed=0):
     rng = np.random.default_rng(seed)
     steps = np.repeat(np.arange(hours), buildings)
     base = rng.normal(1.0, 1.0, hours * buildings)
-    return pd.DataFrame({"step": steps, "building_id": np.tile([f"B{i}" for i in range(buildings)], hours),
-                         "net_consumption_no_battery_kwh": base,
-                         "net_consumption_kwh": base + rng.normal(0, 0.3, base.size)})
+    return pd.DataFrame(
+        {
+            "step": steps,
+            "building_id": np.tile([f"B{i}" for i in range(buildings)], hours),
+            "net_consumption_no_battery_kwh": base,
+            "net_consumption_kwh": base + rng.normal(0, 0.3, base.size),
+        }
+    )
 
 
 def test_net_load_comparison(tmp_path):
-    plot_net_load_comparison(tmp_path / "c.png", {"EMS": _timeseries(seed=1), "oracle": _timeseries(seed=2)})
+    plot_net_load_comparison(
+        tmp_path / "c.png", {"EMS": _timeseries(seed=1), "oracle": _timeseries(seed=2)}
+    )
     assert (tmp_path / "c.png").stat().st_size > 10_000
 
 
@@ -30,9 +38,15 @@ def test_compare_command_names_a_missing_run(tmp_path, capsys):
 
 def test_calibration_figure_only_for_scenarios(tmp_path):
     point = {"forecast": {"effective": {"mae": 0.5, "pit": []}, "issued": {"mae": 0.5, "pit": []}}}
-    assert plot_calibration(tmp_path / "p.png", point) is False and not (tmp_path / "p.png").exists()
+    assert (
+        plot_calibration(tmp_path / "p.png", point) is False and not (tmp_path / "p.png").exists()
+    )
     pit = [0.1] * 10
-    scen = {"forecast": {g: {"pit": pit, "coverage_80": 0.8, "coverage_90": 0.9, "es": 1.0}
-                         for g in ("effective", "issued")}}
+    scen = {
+        "forecast": {
+            g: {"pit": pit, "coverage_80": 0.8, "coverage_90": 0.9, "es": 1.0}
+            for g in ("effective", "issued")
+        }
+    }
     assert plot_calibration(tmp_path / "s.png", scen) is True
     assert (tmp_path / "s.png").stat().st_size > 10_000

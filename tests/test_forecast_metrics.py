@@ -1,4 +1,6 @@
-"""Forecast metrics: hand-computed cases, properties, and the online tracker against a batch recount."""
+"""Forecast metrics: hand-computed cases, properties,
+and the online tracker against a batch recount."""
+
 import math
 
 import numpy as np
@@ -9,8 +11,17 @@ from hypothesis.extra.numpy import arrays
 from scipy.stats import wasserstein_distance
 
 from ems_metrics.forecast_metrics import (
-    ForecastTracker, energy_score, interval_coverage, mac_h, mac_v, mae, pit_histogram, sdc_h, sdc_v,
-    wasserstein_1d)
+    ForecastTracker,
+    energy_score,
+    interval_coverage,
+    mac_h,
+    mac_v,
+    mae,
+    pit_histogram,
+    sdc_h,
+    sdc_v,
+    wasserstein_1d,
+)
 
 # --- hand-computed cases -------------------------------------------------------------------------
 
@@ -34,7 +45,8 @@ def test_mac_h():
 
 
 def test_energy_score_two_scenarios_two_hours():
-    # y = (0, 0); x1 = (3, 4), x2 = (0, 1): ||y - x1|| = 5, ||y - x2|| = 1 -> first term (5 + 1) / 2 = 3.
+    # y = (0, 0); x1 = (3, 4), x2 = (0, 1): ||y - x1|| = 5, ||y - x2|| = 1
+    # -> first term (5 + 1) / 2 = 3.
     # ||x1 - x2|| = ||(3, 3)|| = 3 sqrt(2), counted twice in the double sum: 6 sqrt(2) / (2 * 2^2).
     es = energy_score([0.0, 0.0], [[3.0, 4.0], [0.0, 1.0]])
     assert es == pytest.approx(3 - 0.75 * math.sqrt(2), rel=1e-12)
@@ -45,7 +57,9 @@ def test_energy_score_of_one_scenario_is_the_euclidean_error():
 
 
 def test_wasserstein_equal_sizes_uses_order_statistics():
-    assert wasserstein_1d([0, 1, 5], [3, 0, 2]) == pytest.approx((0 + 1 + 2) / 3)  # [0,1,5] vs [0,2,3]
+    assert wasserstein_1d([0, 1, 5], [3, 0, 2]) == pytest.approx(
+        (0 + 1 + 2) / 3
+    )  # [0,1,5] vs [0,2,3]
 
 
 def test_wasserstein_unequal_sizes():
@@ -55,9 +69,9 @@ def test_wasserstein_unequal_sizes():
 
 
 def test_sdc_h_compares_sorted_sets_not_labels():
-    scen = np.array([[0.0, 2.0, 2.0],
-                     [1.0, 0.0, 5.0]])  # N = 2 scenarios, H = 3 hours
-    # hour 1 vs 0: [0, 2] vs [0, 1] -> 0.5; hour 2 vs 1: [2, 5] vs [0, 2] -> 2.5 (labels would give 1.5, 3.5)
+    scen = np.array([[0.0, 2.0, 2.0], [1.0, 0.0, 5.0]])  # N = 2 scenarios, H = 3 hours
+    # hour 1 vs 0: [0, 2] vs [0, 1] -> 0.5; hour 2 vs 1: [2, 5] vs [0, 2] -> 2.5
+    # (labels would give 1.5, 3.5)
     assert sdc_h(scen) == pytest.approx((0.5 + 2.5) / 2)
 
 
@@ -98,7 +112,9 @@ def test_sdc_symmetric_and_invariant_to_relabelling(data, scen):
     other = data.draw(arrays(float, scen.shape, elements=values))
     perm = data.draw(st.permutations(range(scen.shape[0])))
     assert sdc_v(scen, other, shift=0) == pytest.approx(sdc_v(other, scen, shift=0), abs=1e-9)
-    assert sdc_v(scen[perm], other, shift=1) == pytest.approx(sdc_v(scen, other, shift=1), abs=1e-9)
+    assert sdc_v(scen[perm], other, shift=1) == pytest.approx(
+        sdc_v(scen, other, shift=1), abs=1e-9
+    )
     assert sdc_h(scen[perm]) == pytest.approx(sdc_h(scen), abs=1e-9)
 
 
@@ -132,12 +148,19 @@ def test_wasserstein_of_a_replicated_sample_is_zero(a, k):
 def batch_metrics(points, scens, actual, leads_at):
     """The tracker's summary recounted from all forecasts at once (origins 0..T-1, every hour)."""
     t_end = len(actual)
-    got = {k: [] for k in ("mae", "mac_v", "mac_h", "es", "sdc_v", "sdc_h", "coverage_80", "coverage_90")}
+    got = {
+        k: []
+        for k in ("mae", "mac_v", "mac_h", "es", "sdc_v", "sdc_h", "coverage_80", "coverage_90")
+    }
     by_lead = [[] for _ in range(points.shape[-1])]
     pit = np.zeros(10)
     for k in range(t_end):
         n = min(leads_at(k), t_end - k)
-        point, scen, y = points[k][:, :n], scens[k][:, :, :n].transpose(1, 0, 2), actual[k:k + n].T
+        point, scen, y = (
+            points[k][:, :n],
+            scens[k][:, :, :n].transpose(1, 0, 2),
+            actual[k : k + n].T,
+        )
         got["mae"].append(mae(y, point))
         got["es"].append(energy_score(y, scen))
         got["coverage_80"].append(interval_coverage(y, scen, 0.1, 0.9))
@@ -177,14 +200,15 @@ def test_tracker_matches_batch_recount_with_truncated_horizons():
 
 
 def test_reused_forecast_is_vertically_stable():
-    """The effective forecast of FHC between revisions is the same issue shifted: MAC_V = SDC_V = 0."""
+    """The effective forecast of FHC between revisions is the same issue shifted:
+    MAC_V = SDC_V = 0."""
     rng = np.random.default_rng(1)
     horizon, v_f = 4, 3
     issue = rng.normal(size=(2, horizon + v_f - 1))
     scen = rng.normal(size=(7, 2, horizon + v_f - 1))
     tracker = ForecastTracker()
     for k in range(v_f):
-        tracker.add_forecast(k, issue[:, k:k + horizon], scen[:, :, k:k + horizon])
+        tracker.add_forecast(k, issue[:, k : k + horizon], scen[:, :, k : k + horizon])
     summary = tracker.summary()
     assert summary["mac_v"] == 0.0 and summary["sdc_v"] == 0.0
     assert summary["mae"] is None and summary["es"] is None and summary["mae_by_lead"] == []
@@ -235,7 +259,12 @@ def test_tracker_rejects_bad_input():
 
 
 @settings(max_examples=30, deadline=None)
-@given(seed=st.integers(0, 2**32 - 1), t_end=st.integers(1, 12), lead=st.integers(1, 5), b=st.integers(1, 3))
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    t_end=st.integers(1, 12),
+    lead=st.integers(1, 5),
+    b=st.integers(1, 3),
+)
 def test_tracker_matches_batch_recount_property(seed, t_end, lead, b):
     rng = np.random.default_rng(seed)
     actual = rng.normal(size=(t_end, b))
@@ -244,7 +273,7 @@ def test_tracker_matches_batch_recount_property(seed, t_end, lead, b):
     leads = rng.integers(1, lead + 1, size=t_end)  # horizons may also vary between origins
     tracker = ForecastTracker(end_step=t_end)
     for k in range(t_end):
-        tracker.add_forecast(k, points[k][:, :leads[k]], scens[k][..., :leads[k]])
+        tracker.add_forecast(k, points[k][:, : leads[k]], scens[k][..., : leads[k]])
         tracker.observe_actual(k, actual[k])
     expected = batch_metrics(points, scens, actual, lambda k: leads[k])
     got = tracker.summary()
@@ -272,7 +301,8 @@ def test_interval_coverage_hand_case():
 
 def test_pit_hand_cases():
     scen = np.array([[1.0], [2.0], [3.0]])  # N = 3: PIT intervals of width 1/4
-    # y = 2.5 exceeds 2 scenarios: PIT uniform on [2/4, 3/4] -> bins 5, 6 (of 10) get 0.4, 0.6... exactly:
+    # y = 2.5 exceeds 2 scenarios: PIT uniform on [2/4, 3/4] -> bins 5, 6 (of 10) get 0.4, 0.6...
+    # exactly:
     hist = pit_histogram([2.5], scen)
     expected = np.zeros(10)
     expected[5], expected[6], expected[7] = 0.4, 0.4, 0.2  # [0.5, 0.75] over bins of 0.1
@@ -280,7 +310,9 @@ def test_pit_hand_cases():
     # below every scenario: [0, 1/4]
     np.testing.assert_allclose(pit_histogram([0.0], scen)[:3], [0.4, 0.4, 0.2], atol=1e-12)
     # a perfect sharp forecast (every scenario equals y): ties spread the PIT over [0, 1], flat
-    np.testing.assert_allclose(pit_histogram([2.0], np.full((3, 1), 2.0)), np.full(10, 0.1), atol=1e-12)
+    np.testing.assert_allclose(
+        pit_histogram([2.0], np.full((3, 1), 2.0)), np.full(10, 0.1), atol=1e-12
+    )
 
 
 def test_pit_is_flat_and_coverage_nominal_for_a_calibrated_ensemble():
@@ -299,7 +331,10 @@ def test_pit_is_flat_and_coverage_nominal_for_a_calibrated_ensemble():
 
 
 @settings(max_examples=50, deadline=None)
-@given(arrays(float, (3, 6, 4), elements=st.floats(-5, 5)), arrays(float, (3, 4), elements=st.floats(-5, 5)))
+@given(
+    arrays(float, (3, 6, 4), elements=st.floats(-5, 5)),
+    arrays(float, (3, 4), elements=st.floats(-5, 5)),
+)
 def test_pit_counts_every_target_once_and_ignores_labels(scen, y):
     hist = pit_histogram(y, scen)
     assert hist.sum() == pytest.approx(y.size)

@@ -1,8 +1,12 @@
-"""Forecaster core: causality, online == vectorised, persistence, determinism, history validation."""
+"""Forecaster core: causality, online == vectorised, persistence, determinism,
+history validation."""
+
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
+from ems_forecaster import store
 from ems_forecaster.features import WINDOW, FeatureBuilder
 from ems_forecaster.history import History
 from ems_forecaster.model import NetLoadForecaster
@@ -18,8 +22,12 @@ TEST_ROWS = 500
 
 def _fit(data, seed=0):
     return NetLoadForecaster(N_LEADS, seed=seed, **SMALL).fit(
-        data.non_shiftable_load_kwh[:TRAIN_ROWS], data.solar_generation_kwh[:TRAIN_ROWS],
-        data.exogenous[:TRAIN_ROWS], EXOGENOUS_COLUMNS, progress=False)
+        data.non_shiftable_load_kwh[:TRAIN_ROWS],
+        data.solar_generation_kwh[:TRAIN_ROWS],
+        data.exogenous[:TRAIN_ROWS],
+        EXOGENOUS_COLUMNS,
+        progress=False,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -31,12 +39,16 @@ def model():
 def test_data():
     """Out-of-sample arrays (load, solar, exogenous) of three phase-3 buildings."""
     data = load_phase("3", ["11", "12", "15"])
-    return (data.non_shiftable_load_kwh[:TEST_ROWS].copy(), data.solar_generation_kwh[:TEST_ROWS].copy(),
-            data.exogenous[:TEST_ROWS].copy())
+    return (
+        data.non_shiftable_load_kwh[:TEST_ROWS].copy(),
+        data.solar_generation_kwh[:TEST_ROWS].copy(),
+        data.exogenous[:TEST_ROWS].copy(),
+    )
 
 
 def _variant(model, **attributes):
     import copy
+
     variant = copy.copy(model)
     for name, value in attributes.items():
         setattr(variant, name, value)
@@ -54,9 +66,15 @@ def _run_online(model, arrays, until):
 
 # ------------------------------------------------------------------ causality
 @settings(max_examples=25, deadline=None)
-@given(origin=st.integers(WINDOW, TEST_ROWS - 1), field=st.sampled_from(["load", "solar", "weather", "calendar"]),
-       delay=st.integers(0, 30), seed=st.integers(0, 2**16))
-def test_data_at_or_after_origin_never_changes_the_forecast(model, test_data, origin, field, delay, seed):
+@given(
+    origin=st.integers(WINDOW, TEST_ROWS - 1),
+    field=st.sampled_from(["load", "solar", "weather", "calendar"]),
+    delay=st.integers(0, 30),
+    seed=st.integers(0, 2**16),
+)
+def test_data_at_or_after_origin_never_changes_the_forecast(
+    model, test_data, origin, field, delay, seed
+):
     rng = np.random.default_rng(seed)
     perturbed = [a.copy() for a in test_data]
     start = min(origin + delay, TEST_ROWS - 1)
@@ -73,16 +91,22 @@ def test_data_at_or_after_origin_never_changes_the_forecast(model, test_data, or
     vectorised = model.predict_origins(*test_data, [origin])
     assert np.array_equal(model.predict_origins(*perturbed, [origin]), vectorised)
     ar_only = _variant(model, adapt_step=0.0, ar_lags=2)  # the recent-residual term on its own
-    assert np.array_equal(ar_only.predict_origins(*perturbed, [origin]), ar_only.predict_origins(*test_data, [origin]))
+    assert np.array_equal(
+        ar_only.predict_origins(*perturbed, [origin]),
+        ar_only.predict_origins(*test_data, [origin]),
+    )
     builder = FeatureBuilder(EXOGENOUS_COLUMNS)
-    assert np.array_equal(builder.build(*perturbed, [origin], [1, 2, 3, 24]),
-                          builder.build(*test_data, [origin], [1, 2, 3, 24]))
+    assert np.array_equal(
+        builder.build(*perturbed, [origin], [1, 2, 3, 24]),
+        builder.build(*test_data, [origin], [1, 2, 3, 24]),
+    )
     online = _run_online(model, perturbed, origin).forecast(origin, N_LEADS)
     np.testing.assert_allclose(online, vectorised[0], rtol=0, atol=1e-12)
 
 
 def test_a_future_offset_is_refused():
     from ems_forecaster.features import _rows
+
     with pytest.raises(ValueError, match="offsets"):
         _rows(np.array([200]), [0])
 
@@ -101,9 +125,13 @@ def test_online_features_and_predictions_equal_the_vectorised_ones(model, test_d
         if step + 1 in origins:
             i = int(np.flatnonzero(origins == step + 1)[0])
             window = online.history.padded(WINDOW)
-            features = builder.build(window.load, window.solar, window.exogenous, [WINDOW], np.arange(1, N_LEADS + 1))
+            features = builder.build(
+                window.load, window.solar, window.exogenous, [WINDOW], np.arange(1, N_LEADS + 1)
+            )
             np.testing.assert_allclose(features[:, 0], full_features[:, i], rtol=0, atol=1e-12)
-            np.testing.assert_allclose(online.forecast(step + 1, N_LEADS), vectorised[i], rtol=0, atol=1e-12)
+            np.testing.assert_allclose(
+                online.forecast(step + 1, N_LEADS), vectorised[i], rtol=0, atol=1e-12
+            )
             checked += 1
     assert checked == origins.size
 
@@ -115,7 +143,9 @@ def test_online_adaptation_is_learned_causally_and_deterministically(model, test
     plain = model.predict_origins(*test_data, origins, adapt=False)
     adapted = model.predict_origins(*test_data, origins)
     assert model.adapt_step > 0
-    np.testing.assert_array_equal(adapted[origins <= WINDOW + N_LEADS], plain[origins <= WINDOW + N_LEADS])
+    np.testing.assert_array_equal(
+        adapted[origins <= WINDOW + N_LEADS], plain[origins <= WINDOW + N_LEADS]
+    )
     assert np.abs(adapted - plain)[-5:].max() > 0
     origin = 400
     first = _run_online(model, test_data, origin).forecast(origin, N_LEADS)
@@ -124,12 +154,20 @@ def test_online_adaptation_is_learned_causally_and_deterministically(model, test
     perturbed[1][origin:] = 0.0
     again = _run_online(model, perturbed, origin).forecast(origin, N_LEADS)
     np.testing.assert_array_equal(first, again)
-    np.testing.assert_allclose(first, adapted[origins == origin][0] if origin in origins
-                               else model.predict_origins(*test_data, [origin])[0], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(
+        first,
+        adapted[origins == origin][0]
+        if origin in origins
+        else model.predict_origins(*test_data, [origin])[0],
+        rtol=0,
+        atol=1e-12,
+    )
 
 
 @pytest.mark.parametrize("adapt_step, ar_lags", [(0.0, 1), (0.0, 3), (0.02, 2)])
-def test_recent_residual_term_is_causal_and_agrees_online_and_vectorised(model, test_data, adapt_step, ar_lags):
+def test_recent_residual_term_is_causal_and_agrees_online_and_vectorised(
+    model, test_data, adapt_step, ar_lags
+):
     """The correction by recent residuals: it changes forecasts, online == vectorised, and the
     forecast at origin k ignores rows >= k even with the last row perturbed hugely."""
     variant = _variant(model, adapt_step=adapt_step, ar_lags=ar_lags)
@@ -142,28 +180,41 @@ def test_recent_residual_term_is_causal_and_agrees_online_and_vectorised(model, 
     for step in range(429):
         online.observe(step, load[step], solar[step], exogenous[step])
         if step + 1 >= WINDOW:
-            np.testing.assert_allclose(online.forecast(step + 1, N_LEADS), with_term[step + 1 - WINDOW],
-                                       rtol=0, atol=1e-12)
+            np.testing.assert_allclose(
+                online.forecast(step + 1, N_LEADS),
+                with_term[step + 1 - WINDOW],
+                rtol=0,
+                atol=1e-12,
+            )
     perturbed = [a.copy() for a in test_data]
     perturbed[0][420:] += 50.0
-    np.testing.assert_array_equal(variant.predict_origins(*perturbed, [420]), variant.predict_origins(*test_data, [420]))
+    np.testing.assert_array_equal(
+        variant.predict_origins(*perturbed, [420]), variant.predict_origins(*test_data, [420])
+    )
 
 
 @pytest.mark.parametrize("kind", ["mean", "median"])
 def test_both_correction_kinds_agree_online_and_vectorised(model, test_data, kind):
-    from ems_forecaster.model import ResidualCorrector
     import copy
+
+    from ems_forecaster.model import ResidualCorrector
+
     variant = copy.copy(model)
     variant.adapt_kind, variant.adapt_step = kind, 0.1
     online = _run_online(variant, test_data, 420)
-    np.testing.assert_allclose(online.forecast(420, N_LEADS), variant.predict_origins(*test_data, [420])[0],
-                               rtol=0, atol=1e-12)
+    np.testing.assert_allclose(
+        online.forecast(420, N_LEADS),
+        variant.predict_origins(*test_data, [420])[0],
+        rtol=0,
+        atol=1e-12,
+    )
     with pytest.raises(ValueError, match="kind"):
         ResidualCorrector(2, 3, 0.1, "mode")
 
 
 def test_forecasts_do_not_depend_on_which_origins_are_requested(model, test_data):
-    """The corrector learns from the blend of every hour, so skipping forecasts (v_F > 1) changes nothing."""
+    """The corrector learns from the blend of every hour,
+    so skipping forecasts (v_F > 1) changes nothing."""
     load, solar, exogenous = test_data
     every, sparse = OnlineForecaster(model), OnlineForecaster(model)
     for step in range(450):
@@ -212,10 +263,12 @@ def test_cold_start_forecasts_from_the_first_observation(model, test_data):
 
 # ------------------------------------------------------ persistence, determinism
 def test_save_load_round_trip_is_exact(model, test_data, tmp_path):
-    model.save(tmp_path / "model.pkl")
-    loaded = NetLoadForecaster.load(tmp_path / "model.pkl")
+    store.save(model, tmp_path / "model.model.zip")
+    loaded = store.load(tmp_path / "model.model.zip")
     origins = np.arange(WINDOW, TEST_ROWS, 5)
-    np.testing.assert_array_equal(loaded.predict_origins(*test_data, origins), model.predict_origins(*test_data, origins))
+    np.testing.assert_array_equal(
+        loaded.predict_origins(*test_data, origins), model.predict_origins(*test_data, origins)
+    )
     assert (loaded.adapt_step, loaded.adapt_kind) == (model.adapt_step, model.adapt_kind)
     assert (loaded.ar_lags, loaded.ar_forget) == (model.ar_lags, model.ar_forget)
 
@@ -223,63 +276,85 @@ def test_save_load_round_trip_is_exact(model, test_data, tmp_path):
 def test_same_seed_gives_identical_predictions(model, test_data):
     again = _fit(load_phase("1", ["1", "2"]), seed=0)
     origins = np.arange(WINDOW, TEST_ROWS, 5)
-    np.testing.assert_array_equal(again.predict_origins(*test_data, origins), model.predict_origins(*test_data, origins))
+    np.testing.assert_array_equal(
+        again.predict_origins(*test_data, origins), model.predict_origins(*test_data, origins)
+    )
 
 
 def test_a_model_cut_to_fewer_leads_is_the_model_trained_for_them(model, test_data):
     data = load_phase("1", ["1", "2"])
     two = NetLoadForecaster(2, seed=0, **SMALL).fit(
-        data.non_shiftable_load_kwh[:TRAIN_ROWS], data.solar_generation_kwh[:TRAIN_ROWS],
-        data.exogenous[:TRAIN_ROWS], EXOGENOUS_COLUMNS, progress=False)
-    cut = model.truncated(2)
+        data.non_shiftable_load_kwh[:TRAIN_ROWS],
+        data.solar_generation_kwh[:TRAIN_ROWS],
+        data.exogenous[:TRAIN_ROWS],
+        EXOGENOUS_COLUMNS,
+        progress=False,
+    )
+    cut = store.truncated(model, 2)
     assert cut.settings() == two.settings() and model.n_leads == N_LEADS
     origins = np.arange(WINDOW, TEST_ROWS, 7)
-    np.testing.assert_array_equal(cut.predict_origins(*test_data, origins), two.predict_origins(*test_data, origins))
+    np.testing.assert_array_equal(
+        cut.predict_origins(*test_data, origins), two.predict_origins(*test_data, origins)
+    )
     online_cut, online_two = _run_online(cut, test_data, 300), _run_online(two, test_data, 300)
     np.testing.assert_array_equal(online_cut.forecast(300, 2), online_two.forecast(300, 2))
     for bad in (0, N_LEADS + 1):
         with pytest.raises(ValueError, match="n_leads"):
-            model.truncated(bad)
+            store.truncated(model, bad)
 
 
 def test_train_and_evaluate_on_phases(tmp_path):
-    model = train_from_phase("1", ["1"], n_leads=1, seed=0, path=tmp_path / "m.pkl", progress=False, **SMALL)
-    report = evaluate(NetLoadForecaster.load(tmp_path / "m.pkl"), "3", ["11", "12"])
+    path = tmp_path / "m.model.zip"
+    model = train_from_phase("1", ["1"], n_leads=1, seed=0, path=path, progress=False, **SMALL)
+    report = evaluate(store.load(path), "3", ["11", "12"])
     assert model.n_leads == 1 and len(report["mae_by_lead"]) == 1
     assert 0 < report["mae"] < 1.0 and report["n_origins"] == 8760 - WINDOW
 
 
 def test_a_stale_cached_model_is_retrained_and_a_given_one_is_kept(tmp_path, monkeypatch):
-    from ems_forecaster.factory import default_model_path, load_or_train
-
     monkeypatch.setenv("EMS_MODEL_DIR", str(tmp_path))
-    cached = default_model_path(1, 0)
+    monkeypatch.setattr(store, "TRAINING_BUILDINGS", ("1",))  # the cache's data: one building
+    cached = store.default_path(1, 0)
     stale = train_from_phase("1", ["1"], n_leads=1, seed=0, path=cached, progress=False, **SMALL)
     assert stale.settings() != NetLoadForecaster(1, seed=0).settings()
-    kept = load_or_train(1, 0, cached, progress=False)  # given explicitly: used as it is
+    kept = store.load_or_train(1, 0, cached, progress=False)  # given explicitly: used as it is
     assert kept.n_estimators == SMALL["n_estimators"]
-    fresh = load_or_train(1, 0, progress=False)  # the cache: other settings than the defaults, so trained again
+    fresh = store.load_or_train(1, 0, progress=False)  # the cache: not the defaults, trained again
     assert fresh.settings() == NetLoadForecaster(1, seed=0).settings()
-    assert NetLoadForecaster.load(cached).settings() == fresh.settings()
+    assert store.load(cached).settings() == fresh.settings()
     stamp = cached.stat().st_mtime_ns
-    assert load_or_train(1, 0, progress=False).settings() == fresh.settings() and cached.stat().st_mtime_ns == stamp
+    assert store.load_or_train(1, 0, progress=False).settings() == fresh.settings()
+    assert cached.stat().st_mtime_ns == stamp
 
 
 def test_a_missing_cached_model_is_cut_from_one_with_more_leads(tmp_path, monkeypatch, test_data):
     from ems_forecaster import training
-    from ems_forecaster.factory import default_model_path, load_or_train
 
     monkeypatch.setenv("EMS_MODEL_DIR", str(tmp_path))
-    train_from_phase("1", ["1"], n_leads=3, seed=0, path=default_model_path(3, 0), progress=False, **SMALL)
-    larger = train_from_phase("1", ["1"], n_leads=5, seed=0, path=default_model_path(5, 0), progress=False,
-                              n_estimators=600)  # the default settings, one building to keep it short
-    monkeypatch.setattr(training, "train_from_phase", lambda *a, **k: pytest.fail("trained instead of cut"))
-    cut = load_or_train(2, 0, progress=False)  # leads 3: stale settings, skipped; leads 5: current, cut
+    monkeypatch.setattr(store, "TRAINING_BUILDINGS", ("1",))  # the cache's data: one building
+    train_from_phase(
+        "1", ["1"], n_leads=3, seed=0, path=store.default_path(3, 0), progress=False, **SMALL
+    )
+    larger = train_from_phase(
+        "1",
+        ["1"],
+        n_leads=5,
+        seed=0,
+        path=store.default_path(5, 0),
+        progress=False,
+        n_estimators=600,
+    )  # the default settings
+    monkeypatch.setattr(
+        training, "train_from_phase", lambda *a, **k: pytest.fail("trained instead of cut")
+    )
+    cut = store.load_or_train(2, 0, progress=False)  # leads 3: stale, skipped; 5: current, cut
     assert cut.n_leads == 2 and cut.settings() == NetLoadForecaster(2, seed=0).settings()
-    saved = NetLoadForecaster.load(default_model_path(2, 0))
+    saved = store.load(store.default_path(2, 0))
     origins = np.arange(WINDOW, TEST_ROWS, 9)
-    np.testing.assert_array_equal(saved.predict_origins(*test_data, origins, adapt=False),
-                                  larger.predict_origins(*test_data, origins, 2, adapt=False))
+    np.testing.assert_array_equal(
+        saved.predict_origins(*test_data, origins, adapt=False),
+        larger.predict_origins(*test_data, origins, 2, adapt=False),
+    )
 
 
 # ------------------------------------------------------------------- history
@@ -321,14 +396,23 @@ def test_perfect_forecaster_returns_the_real_future_and_wraps():
     net = load_phase("3").uncontrollable_net_load_kwh
     perfect = PerfectForecaster(net)
     np.testing.assert_array_equal(perfect.forecast(100, 24), net[100:124].T)
-    np.testing.assert_array_equal(perfect.forecast(8750, 24), np.concatenate([net[8750:], net[:14]]).T)
+    np.testing.assert_array_equal(
+        perfect.forecast(8750, 24), np.concatenate([net[8750:], net[:14]]).T
+    )
 
 
-@pytest.mark.parametrize("args, message", [(["--trees", "0", "--model"], "--trees: must be >= 1"),
-                                           (["--trees", "5"], "--trees needs --model")])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--trees", "0", "--model"], "--trees: must be >= 1"),
+        (["--trees", "5"], "--trees needs --model"),
+    ],
+)
 def test_ems_train_refuses_a_bad_tree_count_before_training(tmp_path, args, message):
     from conftest import ems
 
-    model = tmp_path / "m.pkl"
-    proc = ems("train", *args, *([str(model)] if args[-1] == "--model" else []), check=False, timeout=120)
+    model = tmp_path / "m.model.zip"
+    proc = ems(
+        "train", *args, *([str(model)] if args[-1] == "--model" else []), check=False, timeout=120
+    )
     assert proc.returncode == 2 and message in proc.stderr and not model.exists()

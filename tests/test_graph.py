@@ -1,4 +1,6 @@
-"""The closed loop through real node processes and DDS: equal to in-process, robust to bad input."""
+"""The closed loop through real node processes and DDS: equal to in-process,
+robust to bad input."""
+
 import json
 import os
 import time
@@ -13,7 +15,8 @@ from conftest import ems, spinning_node
 
 pytestmark = pytest.mark.graph
 
-# The equality run is an end-to-end case: 72 h in CI, any size with EMS_TEST_HOURS (8760: the year).
+# The equality run is an end-to-end case: 72 h in CI,
+# any size with EMS_TEST_HOURS (8760: the year).
 HOURS = int(os.environ.get("EMS_TEST_HOURS", "72"))
 WINDOW = ["--set", f"start_step={min(2000, 8760 - HOURS)}", "--set", f"hours={HOURS}"]
 
@@ -32,19 +35,29 @@ def test_graph_equals_inproc(tmp_path, forecast, small_model):
     i = pd.read_csv(tmp_path / "inproc" / "timeseries.csv")
     assert len(g) == HOURS * 7
     assert (g.plan_status.iloc[7:] == "plan").all(), g.plan_status.value_counts()
-    np.testing.assert_array_equal(g.requested_energy_kwh, i.requested_energy_kwh)  # identical plans
+    np.testing.assert_array_equal(
+        g.requested_energy_kwh, i.requested_energy_kwh
+    )  # identical plans
     np.testing.assert_array_equal(g.soc_kwh, i.soc_kwh)
     assert np.abs(g.battery_energy_kwh).sum() > 1.0  # the batteries were really used
 
     kg = json.loads((tmp_path / "graph" / "kpis.json").read_text())
     ki = json.loads((tmp_path / "inproc" / "kpis.json").read_text())
     assert kg["kpis"] == ki["kpis"]
-    assert kg["forecast"]["effective"]["mae"] == pytest.approx(ki["forecast"]["effective"]["mae"], rel=1e-9)
+    assert kg["forecast"]["effective"]["mae"] == pytest.approx(
+        ki["forecast"]["effective"]["mae"], rel=1e-9
+    )
     if forecast == "scenarios":  # probabilistic metrics, the same in both modes
         for key in ("es", "sdc_v", "sdc_h", "coverage_80", "coverage_90"):
-            assert kg["forecast"]["effective"][key] == pytest.approx(ki["forecast"]["effective"][key], rel=1e-9)
+            assert kg["forecast"]["effective"][key] == pytest.approx(
+                ki["forecast"]["effective"][key], rel=1e-9
+            )
         assert sum(kg["forecast"]["issued"]["pit"]) == pytest.approx(1.0)
-        assert 0.0 < kg["forecast"]["effective"]["coverage_80"] <= kg["forecast"]["effective"]["coverage_90"]
+        assert (
+            0.0
+            < kg["forecast"]["effective"]["coverage_80"]
+            <= kg["forecast"]["effective"]["coverage_90"]
+        )
     if forecast == "perfect":  # the oracle must beat no battery even on three days
         assert kg["forecast"]["effective"]["mae"] == pytest.approx(0.0, abs=1e-12)
         assert kg["kpis"]["score"] < 0.95
@@ -55,23 +68,38 @@ def test_graph_equals_inproc(tmp_path, forecast, small_model):
     assert counts["/ems/metrics"] == HOURS
     from mcap.reader import make_reader
 
-    with open(next((tmp_path / "graph" / "bag").glob("*.mcap")), "rb") as f:  # the file reads whole
+    with open(
+        next((tmp_path / "graph" / "bag").glob("*.mcap")), "rb"
+    ) as f:  # the file reads whole
         assert sum(1 for _ in make_reader(f).iter_messages()) == sum(counts.values())
     assert (tmp_path / "graph" / "report.png").stat().st_size > 10_000
     assert (tmp_path / "graph" / "calibration.png").exists() == (forecast == "scenarios")
-    saved = yaml.safe_load((tmp_path / "graph" / "config.yaml").read_text())["/**"]["ros__parameters"]
+    saved = yaml.safe_load((tmp_path / "graph" / "config.yaml").read_text())["/**"][
+        "ros__parameters"
+    ]
     assert saved["forecast"] == forecast and saved["hours"] == HOURS
 
 
 def test_missing_optimizer_falls_back_and_keeps_the_bag(tmp_path):
-    """No optimiser in the graph: every hour times out to 0 kWh, the community runs on, the bag is whole."""
+    """No optimiser in the graph: every hour times out to 0 kWh, the community runs on,
+    the bag is whole."""
     from ems_bringup.config import load_config
     from ems_bringup.graph import NODES, run_graph_processes, write_node_params
 
-    cfg = load_config(None, {"forecast": "perfect", "start_step": 100, "hours": 6, "plan_timeout_s": 0.3})
+    cfg = load_config(
+        None, {"forecast": "perfect", "start_step": 100, "hours": 6, "plan_timeout_s": 0.3}
+    )
     bag = tmp_path / "bag"
-    params = write_node_params(tmp_path, {**cfg, "bag_path": str(bag), "timeseries_path": str(tmp_path / "ts.csv"),
-                                          "expected_subscribers": 2, "discovery_timeout_s": 10.0})
+    params = write_node_params(
+        tmp_path,
+        {
+            **cfg,
+            "bag_path": str(bag),
+            "timeseries_path": str(tmp_path / "ts.csv"),
+            "expected_subscribers": 2,
+            "discovery_timeout_s": 10.0,
+        },
+    )
     nodes = [n for n in NODES if n[1] != "optimizer_node"]
     run_graph_processes(params, tmp_path / "logs", 6, 100, progress=False, nodes=nodes)
     ts = pd.read_csv(tmp_path / "ts.csv")
@@ -107,14 +135,18 @@ def test_bad_plans_are_rejected_and_the_run_goes_on(tmp_path, monkeypatch):
     keeps every hour."""
     from ems_bringup.config import load_config
     from ems_bringup.graph import NODES, graph_env, run_graph_processes, write_node_params
+    from ems_core.contract import OBSERVATION, PLAN
     from ems_msgs.msg import BatteryPlan, CommunityObservation
-    from ems_sim.topics import LATCHED, STREAM
 
     env = graph_env()
     monkeypatch.setenv("ROS_DOMAIN_ID", env["ROS_DOMAIN_ID"])
-    cfg = load_config(None, {"forecast": "perfect", "start_step": 300, "hours": 6, "plan_timeout_s": 20.0})
+    cfg = load_config(
+        None, {"forecast": "perfect", "start_step": 300, "hours": 6, "plan_timeout_s": 20.0}
+    )
     bag = tmp_path / "bag"
-    params = write_node_params(tmp_path, {**cfg, "bag_path": str(bag), "timeseries_path": str(tmp_path / "ts.csv")})
+    params = write_node_params(
+        tmp_path, {**cfg, "bag_path": str(bag), "timeseries_path": str(tmp_path / "ts.csv")}
+    )
 
     def on_obs(msg):
         if msg.done:
@@ -122,24 +154,49 @@ def test_bad_plans_are_rejected_and_the_run_goes_on(tmp_path, monkeypatch):
         kind = msg.step % 3
         energy = {0: [float("nan")] * 7 * 24, 1: [1.0] * 3, 2: []}[kind]
         status = "Infeasible_Problem_Detected" if kind == 2 else "optimal"
-        pub.publish(BatteryPlan(origin_step=msg.step, horizon=24, commit_steps=1, status=status,
-                                building_ids=list(msg.building_ids), energy_kwh=energy))
+        pub.publish(
+            BatteryPlan(
+                origin_step=msg.step,
+                horizon=24,
+                commit_steps=1,
+                status=status,
+                building_ids=list(msg.building_ids),
+                energy_kwh=energy,
+            )
+        )
 
     with spinning_node("rogue_optimizer") as node:
-        pub = node.create_publisher(BatteryPlan, "/ems/plan", LATCHED)
-        node.create_subscription(CommunityObservation, "/ems/observation", on_obs, STREAM)
+        pub = node.create_publisher(BatteryPlan, "/ems/plan", PLAN.qos())
+        node.create_subscription(
+            CommunityObservation, "/ems/observation", on_obs, OBSERVATION.qos()
+        )
         t0 = time.monotonic()
-        run_graph_processes(params, tmp_path / "logs", 6, 300, progress=False, env=env,
-                            nodes=[n for n in NODES if n[1] != "optimizer_node"])
+        run_graph_processes(
+            params,
+            tmp_path / "logs",
+            6,
+            300,
+            progress=False,
+            env=env,
+            nodes=[n for n in NODES if n[1] != "optimizer_node"],
+        )
         assert time.monotonic() - t0 < 20.0  # no hour waited for the 20 s timeout
 
     ts = pd.read_csv(tmp_path / "ts.csv")
     controlled = ts[ts.step > 300]
     assert (controlled.requested_energy_kwh == 0).all()
     status = controlled.groupby("step").plan_status.first()
-    assert status[status.index % 3 == 0].str.contains("rejected plan: energy_kwh: non-finite").all()
-    assert status[status.index % 3 == 1].str.contains("rejected plan: energy_kwh: expected 7\\*24").all()
-    assert status[status.index % 3 == 2].str.contains("optimiser: Infeasible_Problem_Detected").all()
+    assert (
+        status[status.index % 3 == 0].str.contains("rejected plan: energy_kwh: non-finite").all()
+    )
+    assert (
+        status[status.index % 3 == 1]
+        .str.contains("rejected plan: energy_kwh: expected 7\\*24")
+        .all()
+    )
+    assert (
+        status[status.index % 3 == 2].str.contains("optimiser: Infeasible_Problem_Detected").all()
+    )
     with Reader(bag) as reader:
         topics = [c.topic for c, _, _ in reader.messages()]
     assert topics.count("/ems/observation") == 6 and topics.count("/ems/plan") == 5

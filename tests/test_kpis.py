@@ -1,4 +1,6 @@
-"""District KPIs against CityLearn 1.8.0's CostFunction, and the online tracker against the batch."""
+"""District KPIs against CityLearn 1.8.0's CostFunction,
+and the online tracker against the batch."""
+
 import math
 
 import numpy as np
@@ -11,8 +13,11 @@ from hypothesis.extra.numpy import arrays
 from ems_metrics.kpis import KPI_NAMES, KpiTracker, district_kpis
 
 RTOL = 1e-12
-# CityLearn 1.8.0's load_factor sets a column by a partial MultiIndex key, which pandas 3 deprecates.
-pytestmark = pytest.mark.filterwarnings("ignore:Setting a new column on a DataFrame with a MultiIndex")
+# CityLearn 1.8.0's load_factor sets a column by a partial MultiIndex key,
+# which pandas 3 deprecates.
+pytestmark = pytest.mark.filterwarnings(
+    "ignore:Setting a new column on a DataFrame with a MultiIndex"
+)
 
 
 def random_run(t, b, seed):
@@ -30,13 +35,17 @@ def citylearn_raw(net, price, carbon):
     district = net.sum(axis=1)
     return {
         "cost": CostFunction.cost(price * district)[-1],
-        "carbon": CostFunction.carbon_emissions((carbon[:, None] * net).clip(min=0).sum(axis=1))[-1],
+        "carbon": CostFunction.carbon_emissions((carbon[:, None] * net).clip(min=0).sum(axis=1))[
+            -1
+        ],
         "ramping": CostFunction.ramping(district)[-1],
         "one_minus_load_factor": CostFunction.load_factor(district, window=730)[-1],
     }
 
 
-@pytest.mark.parametrize("t,b,seed", [(1000, 5, 0), (8760, 7, 1), (730, 3, 2), (1461, 2, 3), (25, 1, 4)])
+@pytest.mark.parametrize(
+    "t,b,seed", [(1000, 5, 0), (8760, 7, 1), (730, 3, 2), (1461, 2, 3), (25, 1, 4)]
+)
 def test_district_kpis_match_citylearn(t, b, seed):
     net, base, price, carbon = random_run(t, b, seed)
     got = district_kpis(net, base, price, carbon)
@@ -99,7 +108,10 @@ def test_tracker_equals_batch_on_every_prefix_across_blocks():
     tracker = KpiTracker(window=window)
     for t in range(len(price)):
         tracker.update(net[t], base[t], price[t], carbon[t])
-        assert_same_kpis(tracker.result(), district_kpis(net[:t + 1], base[:t + 1], price[:t + 1], carbon[:t + 1], window))
+        assert_same_kpis(
+            tracker.result(),
+            district_kpis(net[: t + 1], base[: t + 1], price[: t + 1], carbon[: t + 1], window),
+        )
 
 
 def test_tracker_equals_batch_on_a_year():

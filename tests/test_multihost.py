@@ -1,5 +1,7 @@
-"""The closed loop over three "hosts" (network namespaces on one switch): the same plans and KPIs as
-on one host, with every message between hosts crossing the veth links, none through shared memory."""
+"""The closed loop over three "hosts" (network namespaces on one switch): the same plans and KPIs
+as on one host, with every message between hosts crossing the veth links,
+none through shared memory."""
+
 import os
 import pathlib
 import threading
@@ -21,8 +23,12 @@ if _WHY_NOT:
 HOURS = 72
 START = 2000
 # node -> host: the community on one, forecaster and optimiser on a second, metrics on a third
-PLACEMENT = {"community_node": "community", "forecaster_node": "planner", "optimizer_node": "planner",
-             "metrics_node": "metrics"}
+PLACEMENT = {
+    "community_node": "community",
+    "forecaster_node": "planner",
+    "optimizer_node": "planner",
+    "metrics_node": "metrics",
+}
 
 
 @pytest.fixture(scope="module")
@@ -42,7 +48,9 @@ def node_pids(params_file: pathlib.Path) -> dict[str, int]:
         except (OSError, ValueError):
             continue
         if str(params_file) in argv:
-            name = next((pathlib.Path(a).name for a in argv if pathlib.Path(a).name in PLACEMENT), None)
+            name = next(
+                (pathlib.Path(a).name for a in argv if pathlib.Path(a).name in PLACEMENT), None
+            )
             if name:
                 pids[name] = int(entry.name)
     return pids
@@ -57,18 +65,29 @@ def inspect_nodes(params_file: pathlib.Path, done: threading.Event) -> dict:
             try:
                 netns_inode = os.stat(f"/proc/{pid}/ns/net").st_ino
                 maps = pathlib.Path(f"/proc/{pid}/maps").read_text()
-                sockets = sum(os.readlink(fd).startswith("socket:") for fd in pathlib.Path(f"/proc/{pid}/fd").iterdir())
+                sockets = sum(
+                    os.readlink(fd).startswith("socket:")
+                    for fd in pathlib.Path(f"/proc/{pid}/fd").iterdir()
+                )
             except OSError:  # it exited meanwhile
                 continue
             node = seen.setdefault(name, {"netns": set(), "fastdds_shm": set(), "with_sockets": 0})
             node["netns"].add(netns_inode)
-            node["fastdds_shm"].update(ln.split()[-1] for ln in maps.splitlines() if "/dev/shm/fastrtps" in ln)
+            node["fastdds_shm"].update(
+                ln.split()[-1] for ln in maps.splitlines() if "/dev/shm/fastrtps" in ln
+            )
             node["with_sockets"] += sockets > 0
     return seen
 
 
-def run_graph(out: pathlib.Path, overrides: dict, env: dict | None = None, wrap: dict | None = None,
-              inspect: bool = False, node_only: dict | None = None) -> dict:
+def run_graph(
+    out: pathlib.Path,
+    overrides: dict,
+    env: dict | None = None,
+    wrap: dict | None = None,
+    inspect: bool = False,
+    node_only: dict | None = None,
+) -> dict:
     """What ``ems run --mode graph`` does, with an env and per-node command prefixes of our own
     (``node_only``: node parameters that are not config keys)."""
     from ems_bringup.bag_summary import read_run_bag
@@ -78,22 +97,46 @@ def run_graph(out: pathlib.Path, overrides: dict, env: dict | None = None, wrap:
 
     cfg = load_config(None, overrides)
     out.mkdir(parents=True)
-    params = write_node_params(out, {**cfg, "bag_path": str(out / "bag"),
-                                     "timeseries_path": str(out / "timeseries.csv"), **(node_only or {})})
+    params = write_node_params(
+        out,
+        {
+            **cfg,
+            "bag_path": str(out / "bag"),
+            "timeseries_path": str(out / "timeseries.csv"),
+            **(node_only or {}),
+        },
+    )
     done, seen = threading.Event(), {}
-    watcher = threading.Thread(target=lambda: seen.update(inspect_nodes(params, done))) if inspect else None
+    watcher = (
+        threading.Thread(target=lambda: seen.update(inspect_nodes(params, done)))
+        if inspect
+        else None
+    )
     if watcher:
         watcher.start()
     try:
-        timings = run_graph_processes(params, out / "logs", cfg["hours"], cfg["start_step"], progress=False,
-                                      env={**graph_env(), **(env or {})}, wrap=wrap)
+        timings = run_graph_processes(
+            params,
+            out / "logs",
+            cfg["hours"],
+            cfg["start_step"],
+            progress=False,
+            env={**graph_env(), **(env or {})},
+            wrap=wrap,
+        )
     finally:
         done.set()
         if watcher:
             watcher.join()
     ts = pd.read_csv(out / "timeseries.csv")
-    return {"ts": ts, "kpis": kpis_from_timeseries(ts), "bag": read_run_bag(out / "bag", cfg["start_step"]),
-            "timings": timings, "nodes": seen, "plans": bag_plans(out / "bag")}
+    return {
+        "ts": ts,
+        "kpis": kpis_from_timeseries(ts),
+        "bag": read_run_bag(out / "bag", cfg["start_step"]),
+        "timings": timings,
+        "nodes": seen,
+        "plans": bag_plans(out / "bag"),
+    }
 
 
 def bag_plans(bag: pathlib.Path) -> dict[int, np.ndarray]:
@@ -118,15 +161,25 @@ def bag_bytes(bag: pathlib.Path) -> dict[str, int]:
 
 
 def test_three_hosts_equal_one_host(tmp_path, site, small_model):
-    cfg = {"forecast": "point", "model_path": str(small_model), "start_step": START, "hours": HOURS}
+    cfg = {
+        "forecast": "point",
+        "model_path": str(small_model),
+        "start_step": START,
+        "hours": HOURS,
+    }
     t0 = time.perf_counter()
     one = run_graph(tmp_path / "one_host", cfg, inspect=True)
     t_one = time.perf_counter() - t0
 
     before = {h: site.counters(h) for h in site.addresses}
     t0 = time.perf_counter()
-    multi = run_graph(tmp_path / "three_hosts", cfg, env=site.ros_env(),
-                      wrap={node: site.prefix(host) for node, host in PLACEMENT.items()}, inspect=True)
+    multi = run_graph(
+        tmp_path / "three_hosts",
+        cfg,
+        env=site.ros_env(),
+        wrap={node: site.prefix(host) for node, host in PLACEMENT.items()},
+        inspect=True,
+    )
     t_multi = time.perf_counter() - t0
     moved = {h: {k: v - before[h][k] for k, v in site.counters(h).items()} for h in site.addresses}
     print(f"\none host {t_one:.1f} s, three hosts {t_multi:.1f} s; eth0 traffic: {moved}")
@@ -137,7 +190,9 @@ def test_three_hosts_equal_one_host(tmp_path, site, small_model):
         seen = multi["nodes"][node]
         assert seen["netns"] == {os.stat(f"/run/netns/{site.netns(host)}").st_ino}, (node, seen)
         assert seen["with_sockets"] > 0 and not seen["fastdds_shm"], (node, seen)
-    assert all(seen["fastdds_shm"] for seen in one["nodes"].values()), one["nodes"]  # the check sees it
+    assert all(seen["fastdds_shm"] for seen in one["nodes"].values()), one[
+        "nodes"
+    ]  # the check sees it
 
     # the same closed loop, bit for bit
     g, m = one["ts"], multi["ts"]
@@ -157,7 +212,10 @@ def test_three_hosts_equal_one_host(tmp_path, site, small_model):
     # observations went out through it to both other hosts; each host received at least what its
     # nodes subscribe to from the others (UDP/RTPS headers only add to these payload bytes)
     sizes = bag_bytes(tmp_path / "three_hosts" / "bag")
-    assert moved["community"]["rx_bytes"] > sizes["/ems/plan"] + sizes["/ems/forecast"] + sizes["/ems/metrics"]
+    assert (
+        moved["community"]["rx_bytes"]
+        > sizes["/ems/plan"] + sizes["/ems/forecast"] + sizes["/ems/metrics"]
+    )
     assert moved["community"]["tx_bytes"] > 2 * sizes["/ems/observation"]
     assert moved["planner"]["rx_bytes"] > sizes["/ems/observation"]
     assert moved["metrics"]["rx_bytes"] > sizes["/ems/observation"] + sizes["/ems/forecast"]
@@ -168,15 +226,21 @@ def test_cut_link_means_no_plan(tmp_path, site):
     reaches it but through the link, not even between namespaces of one machine."""
     site.cut("community")
     try:
-        res = run_graph(tmp_path / "cut", {"forecast": "perfect", "start_step": 100, "hours": 4,
-                                           "plan_timeout_s": 0.5},
-                        env=site.ros_env(), wrap={node: site.prefix(host) for node, host in PLACEMENT.items()},
-                        node_only={"discovery_timeout_s": 3.0, "metrics_drain_s": 1.0})
+        res = run_graph(
+            tmp_path / "cut",
+            {"forecast": "perfect", "start_step": 100, "hours": 4, "plan_timeout_s": 0.5},
+            env=site.ros_env(),
+            wrap={node: site.prefix(host) for node, host in PLACEMENT.items()},
+            node_only={"discovery_timeout_s": 3.0, "metrics_drain_s": 1.0},
+        )
     finally:
         site.restore("community")
     ts = res["ts"]
     assert ts[ts.step > 100].plan_status.str.contains("no plan within 0.5 s").all()
-    assert res["bag"]["counts"].get("/ems/plan", 0) == 0 and res["bag"]["counts"].get("/ems/metrics", 0) == 0
+    assert (
+        res["bag"]["counts"].get("/ems/plan", 0) == 0
+        and res["bag"]["counts"].get("/ems/metrics", 0) == 0
+    )
     log = (tmp_path / "cut" / "logs" / "community_node.log").read_text()
     assert "starting with 0 of 3 observation subscribers" in log
 
@@ -193,7 +257,8 @@ def test_link_to_the_planner_cut_for_ten_hours_then_restored(tmp_path, site):
     steps_seen, marks = [], {}
 
     def hours_recorded() -> int:
-        """Hours in the bag so far; 0 while the reader races the writer (asked again 50 ms later)."""
+        """Hours in the bag so far; 0 while the reader races the writer
+        (asked again 50 ms later)."""
         bag = out / "bag"
         try:
             return sum(1 for _ in read_bag(bag, ["/ems/observation"])) if bag.exists() else 0
@@ -214,24 +279,40 @@ def test_link_to_the_planner_cut_for_ten_hours_then_restored(tmp_path, site):
     cutter = threading.Thread(target=partition, args=(done,))
     cutter.start()
     try:
-        res = run_graph(out, cfg, env=site.ros_env(), wrap={node: site.prefix(host) for node, host in PLACEMENT.items()},
-                        node_only={"rate": 10.0, "bag_flush_s": 0.05})
+        res = run_graph(
+            out,
+            cfg,
+            env=site.ros_env(),
+            wrap={node: site.prefix(host) for node, host in PLACEMENT.items()},
+            node_only={"rate": 10.0, "bag_flush_s": 0.05},
+        )
     finally:
         done.set()
         cutter.join()
         if site.link_up("planner") is False:
             site.restore("planner")
-    undisturbed = run_graph(tmp_path / "undisturbed", cfg, env=site.ros_env(),
-                            wrap={node: site.prefix(host) for node, host in PLACEMENT.items()})
+    undisturbed = run_graph(
+        tmp_path / "undisturbed",
+        cfg,
+        env=site.ros_env(),
+        wrap={node: site.prefix(host) for node, host in PLACEMENT.items()},
+    )
     assert "cut" in marks and "restored" in marks, marks
-    obs = [store.deserialize_cdr(m.data, m.msgtype) for m in read_bag(out / "bag", ["/ems/observation"])]
+    obs = [
+        store.deserialize_cdr(m.data, m.msgtype)
+        for m in read_bag(out / "bag", ["/ems/observation"])
+    ]
     steps_seen = [int(o.step) for o in obs]
     assert steps_seen == list(range(701, 781))  # no hour lost from the record
     status = res["ts"].groupby("step").plan_status.first()
     fallback = status[status.str.startswith("fallback")]
-    print(f"\npartition {marks}: {len(fallback)} hours under fallback; score {res['kpis']['score']:.5f} "
-          f"vs undisturbed {undisturbed['kpis']['score']:.5f}")
-    # the cut's 10 h, plus the hours (0.5 s each) the planner takes to be heard again: 3 idle, up to ~10 loaded
+    print(
+        f"\npartition {marks}: {len(fallback)} hours under fallback; "
+        f"score {res['kpis']['score']:.5f} "
+        f"vs undisturbed {undisturbed['kpis']['score']:.5f}"
+    )
+    # the cut's 10 h, plus the hours (0.5 s each) the planner takes to be heard again:
+    # 3 idle, up to ~10 loaded
     assert 6 <= len(fallback) <= 22, fallback
     assert (status.iloc[-20:] == "plan").all(), status.iloc[-20:]
     assert abs(res["kpis"]["score"] - undisturbed["kpis"]["score"]) < 0.05

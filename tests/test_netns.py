@@ -1,4 +1,5 @@
 """Sites of network namespaces (ems_bringup.netns): addresses, isolation, cut/restore, teardown."""
+
 import json
 import os
 import subprocess
@@ -40,11 +41,24 @@ def site():
 
 
 def udp_arrives(site, src: str, dst: str, timeout_s: float = 1.0) -> bool:
-    """Datagrams from host ``src`` to host ``dst``, one every 0.1 s for ``timeout_s``: did one arrive?"""
-    rx = subprocess.Popen([*site.prefix(dst), sys.executable, "-c", RECEIVE, site.addresses[dst],
-                           str(timeout_s + 0.5)], stdout=subprocess.PIPE, text=True)
+    """Datagrams from host ``src`` to host ``dst``,
+    one every 0.1 s for ``timeout_s``: did one arrive?"""
+    rx = subprocess.Popen(
+        [
+            *site.prefix(dst),
+            sys.executable,
+            "-c",
+            RECEIVE,
+            site.addresses[dst],
+            str(timeout_s + 0.5),
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     time.sleep(0.3)  # bound
-    tx = subprocess.Popen([*site.prefix(src), sys.executable, "-c", SEND, site.addresses[dst], str(timeout_s)])
+    tx = subprocess.Popen(
+        [*site.prefix(src), sys.executable, "-c", SEND, site.addresses[dst], str(timeout_s)]
+    )
     try:
         return rx.communicate(timeout=timeout_s + 5)[0].strip() == "hello"
     finally:
@@ -55,8 +69,15 @@ def udp_arrives(site, src: str, dst: str, timeout_s: float = 1.0) -> bool:
 def test_hosts_have_their_addresses_and_reach_each_other(site):
     assert site.addresses == {"a": "10.77.0.1", "b": "10.77.0.2", "c": "10.77.0.3"}
     assert set(site.namespaces) <= set(netns.list_namespaces())
-    shown = json.loads(site.run("b", ["ip", "-j", "-4", "addr", "show", "dev", "eth0"], capture_output=True,
-                                text=True, check=True).stdout)
+    shown = json.loads(
+        site.run(
+            "b",
+            ["ip", "-j", "-4", "addr", "show", "dev", "eth0"],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout
+    )
     assert shown[0]["addr_info"][0]["local"] == "10.77.0.2"
     before = site.counters("b")
     assert udp_arrives(site, "a", "b") and udp_arrives(site, "c", "b")
@@ -66,9 +87,15 @@ def test_hosts_have_their_addresses_and_reach_each_other(site):
 
 
 def test_hosts_see_only_their_own_links(site):
-    links = json.loads(site.run("a", ["ip", "-j", "link", "show"], capture_output=True, text=True, check=True).stdout)
+    links = json.loads(
+        site.run(
+            "a", ["ip", "-j", "link", "show"], capture_output=True, text=True, check=True
+        ).stdout
+    )
     assert sorted(link["ifname"] for link in links) == ["eth0", "lo"]
-    routes = site.run("a", ["ip", "route", "show"], capture_output=True, text=True, check=True).stdout
+    routes = site.run(
+        "a", ["ip", "route", "show"], capture_output=True, text=True, check=True
+    ).stdout
     assert "default" not in routes
 
 
@@ -81,7 +108,9 @@ def test_cut_stops_both_directions_of_one_link_until_restored(site):
     site.restore("b")
     assert site.link_up("b")
     # a and b may still be resolving each other's address (ARP retries once a second): allow that
-    assert udp_arrives(site, "a", "b", timeout_s=3.0) and udp_arrives(site, "b", "a", timeout_s=3.0)
+    assert udp_arrives(site, "a", "b", timeout_s=3.0) and udp_arrives(
+        site, "b", "a", timeout_s=3.0
+    )
 
 
 TALK = """
@@ -105,10 +134,19 @@ print(" ".join(map(repr, got)))
 
 def test_dds_between_hosts_stops_while_cut_and_resumes(site):
     env = {**os.environ, **site.ros_env(), "ROS_DOMAIN_ID": str(1 + os.getpid() % 100)}
-    sub = subprocess.Popen([*site.prefix("b"), sys.executable, "-c", TALK, "sub", "11"], env=env,
-                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    pub = subprocess.Popen([*site.prefix("a"), sys.executable, "-c", TALK, "pub", "11"], env=env,
-                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    sub = subprocess.Popen(
+        [*site.prefix("b"), sys.executable, "-c", TALK, "sub", "11"],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    pub = subprocess.Popen(
+        [*site.prefix("a"), sys.executable, "-c", TALK, "pub", "11"],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     try:
         time.sleep(4.0)
         t_cut = time.monotonic()
@@ -137,8 +175,12 @@ def test_close_removes_every_namespace_even_when_the_block_fails():
 
 
 def test_stale_sites_of_dead_processes_are_removed():
-    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
-                          text=True, check=True)
+    dead = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     stale = f"{netns.PREFIX}{dead.stdout.strip()}-abc123-sw"
     netns.ip("netns", "add", stale)
     with netns.create_site(["live"]) as live:
@@ -147,12 +189,15 @@ def test_stale_sites_of_dead_processes_are_removed():
         assert stale not in names and set(live.namespaces) <= set(names)
 
 
-@pytest.mark.parametrize("hosts, subnet, needle", [
-    (["Bad"], "10.77.0.0/24", "hosts must be"),
-    (["sw"], "10.77.0.0/24", "hosts must be"),
-    (["a", "a"], "10.77.0.0/24", "hosts must be"),
-    (["a", "b", "c"], "10.77.0.0/30", "too few addresses"),
-])
+@pytest.mark.parametrize(
+    "hosts, subnet, needle",
+    [
+        (["Bad"], "10.77.0.0/24", "hosts must be"),
+        (["sw"], "10.77.0.0/24", "hosts must be"),
+        (["a", "a"], "10.77.0.0/24", "hosts must be"),
+        (["a", "b", "c"], "10.77.0.0/30", "too few addresses"),
+    ],
+)
 def test_bad_sites_are_refused_by_name(hosts, subnet, needle):
     with pytest.raises(netns.NetnsError, match=needle):
         netns.create_site(hosts, subnet)

@@ -1,15 +1,25 @@
-"""Scenario generators: seeded and reproducible, the study's noise model, our residual trajectories."""
+"""Scenario generators: seeded and reproducible, the study's noise model,
+our residual trajectories."""
+
 import numpy as np
 import pytest
 
+from ems_forecaster import scenarios, store
 from ems_forecaster.factory import make_forecast_service
-from ems_forecaster.model import NetLoadForecaster
-from ems_forecaster import scenarios
 from ems_forecaster.features import LEVEL_FEATURE, WINDOW
+from ems_forecaster.model import NetLoadForecaster
 from ems_forecaster.online import OnlineForecaster
 from ems_forecaster.scenarios import (
-    GaussianProportional, PerfectScenarios, ResidualLibrary, ResidualTrajectories, fit_residual_library,
-    load_or_fit_library, make_generator, model_digest, residual_library_path)
+    GaussianProportional,
+    PerfectScenarios,
+    ResidualLibrary,
+    ResidualTrajectories,
+    fit_residual_library,
+    load_or_fit_library,
+    make_generator,
+    model_digest,
+    residual_library_path,
+)
 from ems_forecaster.service import ForecastService
 from ems_forecaster.training import train_from_phase
 from ems_sim.dataset import EXOGENOUS_COLUMNS, load_phase
@@ -33,7 +43,11 @@ def test_draws_depend_on_seed_and_origin_only():
     point = np.random.default_rng(0).normal(size=(3, 6))
     lib = _synthetic_library()
     for gen in (GaussianProportional(7, seed=1), ResidualTrajectories(lib, 7, seed=1)):
-        other = type(gen)(7, seed=2) if isinstance(gen, GaussianProportional) else ResidualTrajectories(lib, 7, 2)
+        other = (
+            type(gen)(7, seed=2)
+            if isinstance(gen, GaussianProportional)
+            else ResidualTrajectories(lib, 7, 2)
+        )
         a = gen.draw(30, point, np.ones(3))
         gen.draw(31, point, np.ones(3))  # an intermediate draw must not shift the next one
         np.testing.assert_array_equal(gen.draw(30, point, np.ones(3)), a)
@@ -48,7 +62,8 @@ def test_perfect_scenarios_are_copies():
 
 
 def _synthetic_library(days=30, donors=3, leads=6):
-    """Each trajectory is constant across leads, equal to 100 * hour-of-day + donor + day / 1000."""
+    """Each trajectory is constant across leads,
+    equal to 100 * hour-of-day + donor + day / 1000."""
     origins = np.arange(200, 200 + 24 * days)
     base = (100.0 * (origins % 24))[:, None] + np.arange(donors)[None, :]
     base = base + (np.arange(origins.size) // 24 / 1000.0)[:, None]
@@ -75,10 +90,14 @@ def test_residual_trajectories_never_use_trajectories_overlapping_the_targets():
     rows = lib.candidates(origin, 6)
     assert np.all(lib.origins[rows] % 24 == origin % 24)
     assert np.all(np.abs(lib.origins[rows] - origin) >= 6)
-    assert lib.candidates(origin, 30).size == rows.size - 2  # the days before and after drop out too
+    assert (
+        lib.candidates(origin, 30).size == rows.size - 2
+    )  # the days before and after drop out too
     scen = ResidualTrajectories(lib, 200, seed=0).draw(origin, np.zeros((2, 6)), np.ones(2))
     days = np.round((scen[:, 0, 0] % 1) * 1000)
-    assert 10 not in days and len(np.unique(days)) == 29  # never the origin's own day, all others used
+    assert (
+        10 not in days and len(np.unique(days)) == 29
+    )  # never the origin's own day, all others used
 
 
 def test_residual_trajectories_reject_bad_input():
@@ -96,7 +115,9 @@ def test_residual_trajectories_reject_bad_input():
     with pytest.raises(ValueError, match="residuals: non-finite"):
         ResidualLibrary(np.arange(2), np.full((2, 1, 3), np.nan))
     with pytest.raises(ValueError, match="no trajectory for hour"):
-        ResidualTrajectories(ResidualLibrary(np.array([5]), np.zeros((1, 1, 3))), 2).draw(5, np.zeros((1, 3)), np.ones(1))
+        ResidualTrajectories(ResidualLibrary(np.array([5]), np.zeros((1, 1, 3))), 2).draw(
+            5, np.zeros((1, 3)), np.ones(1)
+        )
 
 
 @pytest.fixture(scope="module")
@@ -105,20 +126,28 @@ def two_lead_library():
 
 
 def test_library_is_cross_fitted_one_building_out(tmp_path, two_lead_library):
-    """Building k's trajectories come from a model trained on the other in-sample buildings only."""
+    """Building k's trajectories come from a model trained on the other
+    in-sample buildings only."""
     lib = two_lead_library
     data = load_phase("1")
     assert lib.residuals.shape == (data.n_hours - 168 - 1, 5, 2)
     others = [b for b in data.building_ids if b != "Building_3"]
     fold = train_from_phase("1", others, n_leads=2, seed=0, progress=False, **SMALL)
     k = data.building_ids.index("Building_3")
-    forecast = fold.predict_origins(data.non_shiftable_load_kwh[:, [k]], data.solar_generation_kwh[:, [k]],
-                                    data.exogenous, lib.origins, 2)[:, 0]
+    forecast = fold.predict_origins(
+        data.non_shiftable_load_kwh[:, [k]],
+        data.solar_generation_kwh[:, [k]],
+        data.exogenous,
+        lib.origins,
+        2,
+    )[:, 0]
     net = data.uncontrollable_net_load_kwh[:, k]
     actual = net[lib.origins[:, None] + np.arange(2)]
     load = data.non_shiftable_load_kwh[:, k]
-    level = np.maximum([load[o - 168:o].mean() for o in lib.origins], 0.05)
-    np.testing.assert_allclose(lib.residuals[:, k], (actual - forecast) / level[:, None], rtol=1e-9, atol=1e-9)
+    level = np.maximum([load[o - 168 : o].mean() for o in lib.origins], 0.05)
+    np.testing.assert_allclose(
+        lib.residuals[:, k], (actual - forecast) / level[:, None], rtol=1e-9, atol=1e-9
+    )
     path = tmp_path / "lib.npz"
     lib.source = "abc"
     lib.save(path)
@@ -127,34 +156,50 @@ def test_library_is_cross_fitted_one_building_out(tmp_path, two_lead_library):
     assert back.source == "abc"
 
 
-def test_a_shorter_library_is_cut_from_stored_folds_and_equals_a_fresh_fit(tmp_path, two_lead_library):
+def test_a_shorter_library_is_cut_from_stored_folds_and_equals_a_fresh_fit(
+    tmp_path, two_lead_library
+):
     folds = tmp_path / "folds"
-    three = fit_residual_library(NetLoadForecaster(3, seed=0, **SMALL), phase="1", progress=False, folds=folds)
+    three = fit_residual_library(
+        NetLoadForecaster(3, seed=0, **SMALL), phase="1", progress=False, folds=folds
+    )
     stored = sorted(folds.iterdir())
-    assert [p.name for p in stored] == [f"without_Building_{k}.pkl" for k in range(1, 6)]
+    assert [p.name for p in stored] == [f"without_Building_{k}.model.zip" for k in range(1, 6)]
     stamps = [p.stat().st_mtime_ns for p in stored]
-    cut = fit_residual_library(NetLoadForecaster(2, seed=0, **SMALL), phase="1", progress=False, folds=folds)
+    cut = fit_residual_library(
+        NetLoadForecaster(2, seed=0, **SMALL), phase="1", progress=False, folds=folds
+    )
     assert [p.stat().st_mtime_ns for p in stored] == stamps  # nothing trained again
     np.testing.assert_array_equal(cut.origins, two_lead_library.origins)
     np.testing.assert_array_equal(cut.residuals, two_lead_library.residuals)  # bit for bit
     assert three.residuals.shape[2] == 3
-    assert scenarios._stored_fold(NetLoadForecaster(2, seed=1, **SMALL), stored[0]) is None  # other settings
-    assert scenarios._stored_fold(NetLoadForecaster(4, seed=0, **SMALL), stored[0]) is None  # too few leads
+    without_1 = {"phase": "1", "buildings": [f"Building_{k}" for k in range(2, 6)], "hours": 8760}
+    recipe = store.recipe(NetLoadForecaster(2, seed=0, **SMALL))
+    assert store.find(stored[0], 2, recipe, without_1).n_leads == 2  # cut from the 3-lead fold
+    assert store.find(stored[0], 2, {**recipe, "seed": 1}, without_1) is None  # other settings
+    assert store.find(stored[0], 4, recipe, without_1) is None  # too few leads
+    other_data = {**without_1, "buildings": ["Building_2"]}
+    assert store.find(stored[0], 2, recipe, other_data) is None
 
 
 def test_library_is_refitted_for_a_changed_model(tmp_path, monkeypatch):
-    model_file = tmp_path / "m.pkl"
+    model_file = tmp_path / "m.model.zip"
     model_file.write_bytes(b"model one")
     fits = []
-    monkeypatch.setattr(scenarios, "fit_residual_library",
-                        lambda model, progress=True, folds=None: fits.append(1) or _synthetic_library(leads=4))
+    monkeypatch.setattr(
+        scenarios,
+        "fit_residual_library",
+        lambda model, progress=True, folds=None: fits.append(1) or _synthetic_library(leads=4),
+    )
     model = NetLoadForecaster(4)
     first = load_or_fit_library(model, model_file, progress=False)
     assert len(fits) == 1 and first.source == model_digest(model_file)
     load_or_fit_library(model, model_file, progress=False)
     assert len(fits) == 1  # cached
     model_file.write_bytes(b"model two")  # retrained
-    assert load_or_fit_library(model, model_file, progress=False).source == model_digest(model_file)
+    assert load_or_fit_library(model, model_file, progress=False).source == model_digest(
+        model_file
+    )
     assert len(fits) == 2
 
 
@@ -166,8 +211,14 @@ def test_service_issues_equiprobable_scenarios():
         def forecast(self, origin, n):
             return np.ones((2, n))
 
-    service = ForecastService(Constant(), v_f=2, horizon=3, first_step=1, method="x",
-                              generator=GaussianProportional(6, seed=0))
+    service = ForecastService(
+        Constant(),
+        v_f=2,
+        horizon=3,
+        first_step=1,
+        method="x",
+        generator=GaussianProportional(6, seed=0),
+    )
     fc = service.on_observation(1, [1, 1], [0, 0], np.zeros(len(EXOGENOUS_COLUMNS)))
     assert fc.scenarios.shape == (6, 2, 4) and fc.point.shape == (2, 4)
     np.testing.assert_allclose(fc.weights, np.full(6, 1 / 6))
@@ -179,23 +230,38 @@ def test_factory_perfect_generator_and_residual_library_beside_the_model(tmp_pat
     perfect = make_forecast_service({**params, "forecast": "scenarios", "generator": "perfect"})
     data = load_phase("3")
     for step in range(1, 4):
-        fc = perfect.on_observation(step, data.non_shiftable_load_kwh[step - 1], data.solar_generation_kwh[step - 1],
-                                    data.exogenous[step - 1])
+        fc = perfect.on_observation(
+            step,
+            data.non_shiftable_load_kwh[step - 1],
+            data.solar_generation_kwh[step - 1],
+            data.exogenous[step - 1],
+        )
     truth = data.uncontrollable_net_load_kwh[3:7].T
     np.testing.assert_allclose(fc.point, truth)
     assert fc.scenarios.shape == (3, 7, 4) and np.all(fc.scenarios == truth)
 
     model = train_from_phase("1", n_leads=4, seed=0, progress=False, **SMALL)
-    model_file = tmp_path / "m.pkl"
-    model.save(model_file)
+    model_file = tmp_path / "m.model.zip"
+    store.save(model, model_file)
     beside = _synthetic_library(leads=4)
     beside.source = model_digest(model_file)
     beside.save(residual_library_path(model_file))  # found beside the model
-    service = make_forecast_service({**params, "forecast": "scenarios", "generator": "residual_trajectories",
-                                     "model_path": str(model_file)}, progress=False)
+    service = make_forecast_service(
+        {
+            **params,
+            "forecast": "scenarios",
+            "generator": "residual_trajectories",
+            "model_path": str(model_file),
+        },
+        progress=False,
+    )
     for step in range(1, 4):
-        fc = service.on_observation(step, data.non_shiftable_load_kwh[step - 1], data.solar_generation_kwh[step - 1],
-                                    data.exogenous[step - 1])
+        fc = service.on_observation(
+            step,
+            data.non_shiftable_load_kwh[step - 1],
+            data.solar_generation_kwh[step - 1],
+            data.exogenous[step - 1],
+        )
     assert fc.method == "lgbm+linear/residual_trajectories"
     errors = (fc.scenarios - fc.point) / service.level()[None, :, None]
     assert np.all(np.floor(errors / 100.0) == 3)  # origin 3: the library's hour-3 trajectories
@@ -203,7 +269,12 @@ def test_factory_perfect_generator_and_residual_library_beside_the_model(tmp_pat
     # the level it scales by is the model's own normalising feature, also on a padded cold start
     online = OnlineForecaster(model)
     for step in range(30):
-        online.observe(step, data.non_shiftable_load_kwh[step], data.solar_generation_kwh[step], data.exogenous[step])
+        online.observe(
+            step,
+            data.non_shiftable_load_kwh[step],
+            data.solar_generation_kwh[step],
+            data.exogenous[step],
+        )
     padded = online.history.padded(WINDOW)
     feature = model._builder.build(padded.load, padded.solar, padded.exogenous, [WINDOW], [1])
     expected = np.maximum(feature[0, 0, :, model._builder.names.index(LEVEL_FEATURE)], 0.05)

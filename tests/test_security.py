@@ -1,6 +1,7 @@
 """What security the Fast DDS of these wheels gives (docs/security.md): no DDS Security, so a
 deployment is kept apart by domain id and network instead. These tests pin that finding, so that a
 wheel update that brings the security plugins fails here and the decision is revisited."""
+
 import os
 import pathlib
 import shutil
@@ -65,42 +66,120 @@ def openssl(*args: str, cwd: pathlib.Path) -> None:
 
 @pytest.fixture(scope="module")
 def keystore(tmp_path_factory):
-    """A complete, valid keystore in sros2's layout (CA, enclave /ems/community with its certificate,
-    key, signed governance and permissions), made with the openssl CLI."""
+    """A complete, valid keystore in sros2's layout (CA, enclave /ems/community with its
+    certificate, key, signed governance and permissions), made with the openssl CLI."""
     if shutil.which("openssl") is None:
         pytest.skip("the openssl CLI is needed to make a keystore")
     ks = tmp_path_factory.mktemp("keystore")
     enclave = ks / "enclaves" / "ems" / "community"
     enclave.mkdir(parents=True)
     openssl("ecparam", "-name", "prime256v1", "-genkey", "-noout", "-out", "ca.key.pem", cwd=ks)
-    openssl("req", "-x509", "-new", "-key", "ca.key.pem", "-days", "30", "-subj", "/CN=ems_ca",
-            "-out", "ca.cert.pem", cwd=ks)
-    openssl("ecparam", "-name", "prime256v1", "-genkey", "-noout", "-out", str(enclave / "key.pem"), cwd=ks)
-    openssl("req", "-new", "-key", str(enclave / "key.pem"), "-subj", "/CN=community", "-out", "node.csr", cwd=ks)
-    openssl("x509", "-req", "-in", "node.csr", "-CA", "ca.cert.pem", "-CAkey", "ca.key.pem", "-CAcreateserial",
-            "-days", "30", "-out", str(enclave / "cert.pem"), cwd=ks)
+    openssl(
+        "req",
+        "-x509",
+        "-new",
+        "-key",
+        "ca.key.pem",
+        "-days",
+        "30",
+        "-subj",
+        "/CN=ems_ca",
+        "-out",
+        "ca.cert.pem",
+        cwd=ks,
+    )
+    openssl(
+        "ecparam",
+        "-name",
+        "prime256v1",
+        "-genkey",
+        "-noout",
+        "-out",
+        str(enclave / "key.pem"),
+        cwd=ks,
+    )
+    openssl(
+        "req",
+        "-new",
+        "-key",
+        str(enclave / "key.pem"),
+        "-subj",
+        "/CN=community",
+        "-out",
+        "node.csr",
+        cwd=ks,
+    )
+    openssl(
+        "x509",
+        "-req",
+        "-in",
+        "node.csr",
+        "-CA",
+        "ca.cert.pem",
+        "-CAkey",
+        "ca.key.pem",
+        "-CAcreateserial",
+        "-days",
+        "30",
+        "-out",
+        str(enclave / "cert.pem"),
+        cwd=ks,
+    )
     for name in ("identity_ca.cert.pem", "permissions_ca.cert.pem"):
         shutil.copy(ks / "ca.cert.pem", enclave / name)
     (ks / "governance.xml").write_text(GOVERNANCE)
     (ks / "permissions.xml").write_text(PERMISSIONS.format(node="community"))
     for doc in ("governance", "permissions"):
-        openssl("smime", "-sign", "-text", "-in", f"{doc}.xml", "-signer", "ca.cert.pem", "-inkey", "ca.key.pem",
-                "-out", str(enclave / f"{doc}.p7s"), cwd=ks)
-        openssl("smime", "-verify", "-in", str(enclave / f"{doc}.p7s"), "-CAfile", "ca.cert.pem",
-                "-out", os.devnull, cwd=ks)
+        openssl(
+            "smime",
+            "-sign",
+            "-text",
+            "-in",
+            f"{doc}.xml",
+            "-signer",
+            "ca.cert.pem",
+            "-inkey",
+            "ca.key.pem",
+            "-out",
+            str(enclave / f"{doc}.p7s"),
+            cwd=ks,
+        )
+        openssl(
+            "smime",
+            "-verify",
+            "-in",
+            str(enclave / f"{doc}.p7s"),
+            "-CAfile",
+            "ca.cert.pem",
+            "-out",
+            os.devnull,
+            cwd=ks,
+        )
     return ks
 
 
 def ros_env(domain: int, **extra: str) -> dict:
     env = {k: v for k, v in os.environ.items() if not k.startswith("ROS_SECURITY_")}
-    return {**env, "ROS_DOMAIN_ID": str(domain), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", **extra}
+    return {
+        **env,
+        "ROS_DOMAIN_ID": str(domain),
+        "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
+        **extra,
+    }
 
 
 def talk(pub_env: dict, sub_env: dict, secs: float = 4.0) -> int:
     """Plans the subscriber received from the publisher in ``secs`` (both started at once)."""
-    sub = subprocess.Popen([sys.executable, "-c", TALK, "sub", str(secs + 1)], env=sub_env,
-                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    pub = subprocess.run([sys.executable, "-c", TALK, "pub", str(secs)], env=pub_env, capture_output=True, text=True)
+    sub = subprocess.Popen(
+        [sys.executable, "-c", TALK, "sub", str(secs + 1)],
+        env=sub_env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    pub = subprocess.run(
+        [sys.executable, "-c", TALK, "pub", str(secs)], env=pub_env, capture_output=True, text=True
+    )
     out, err = sub.communicate(timeout=secs + 30)
     assert pub.returncode == 0 and sub.returncode == 0, pub.stderr + err
     return int(out.split()[-1])
@@ -114,12 +193,21 @@ def test_ros_security_enable_is_refused_by_this_fast_dds(keystore):
     """rcl finds the enclave, and rmw_fastrtps refuses to create the node: Fast DDS was built
     without -DSECURITY=ON. Enforce or Permissive alike: no secured node can start."""
     for strategy in ("Enforce", "Permissive"):
-        env = ros_env(domain(), ROS_SECURITY_ENABLE="true", ROS_SECURITY_STRATEGY=strategy,
-                      ROS_SECURITY_KEYSTORE=str(keystore), ROS_SECURITY_ENCLAVE_OVERRIDE="/ems/community")
-        proc = subprocess.run([sys.executable, "-c", TALK, "pub", "0.1"], env=env, capture_output=True, text=True)
+        env = ros_env(
+            domain(),
+            ROS_SECURITY_ENABLE="true",
+            ROS_SECURITY_STRATEGY=strategy,
+            ROS_SECURITY_KEYSTORE=str(keystore),
+            ROS_SECURITY_ENCLAVE_OVERRIDE="/ems/community",
+        )
+        proc = subprocess.run(
+            [sys.executable, "-c", TALK, "pub", "0.1"], env=env, capture_output=True, text=True
+        )
         assert proc.returncode != 0, strategy
         assert "Found security directory" in proc.stderr
-        assert "This Fast DDS version doesn't have the security libraries" in proc.stderr, proc.stderr
+        assert "This Fast DDS version doesn't have the security libraries" in proc.stderr, (
+            proc.stderr
+        )
 
 
 def test_security_properties_in_a_profile_are_silently_ignored(keystore, tmp_path):
@@ -141,9 +229,13 @@ def test_security_properties_in_a_profile_are_silently_ignored(keystore, tmp_pat
     profile.write_text(
         '<?xml version="1.0" encoding="UTF-8"?>\n'
         '<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">'
-        '<participant profile_name="secure" is_default_profile="true"><rtps><propertiesPolicy><properties>'
-        + "".join(f"<property><name>{k}</name><value>{v}</value></property>" for k, v in props.items())
-        + "</properties></propertiesPolicy></rtps></participant></profiles>\n")
+        '<participant profile_name="secure" is_default_profile="true">'
+        "<rtps><propertiesPolicy><properties>"
+        + "".join(
+            f"<property><name>{k}</name><value>{v}</value></property>" for k, v in props.items()
+        )
+        + "</properties></propertiesPolicy></rtps></participant></profiles>\n"
+    )
     secured = ros_env(domain(), FASTRTPS_DEFAULT_PROFILES_FILE=str(profile))
     assert talk(secured, ros_env(domain())) > 10
 

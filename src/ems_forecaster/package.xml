@@ -9,6 +9,10 @@
   <exec_depend>rclpy</exec_depend>
   <exec_depend>ems_msgs</exec_depend>
   <exec_depend>ems_sim</exec_depend>
+  <exec_depend>ems_core</exec_depend>
+  <exec_depend>python3-lightgbm-pip</exec_depend>
+  <exec_depend>python3-numpy</exec_depend>
+  <exec_depend>python3-tqdm</exec_depend>
   <export>
     <build_type>ament_python</build_type>
   </export>

@@ -7,10 +7,14 @@
   <maintainer email="ems@example.org">EMS team</maintainer>
   <license>Apache-2.0</license>
   <exec_depend>rclpy</exec_depend>
+  <exec_depend>lifecycle_msgs</exec_depend>
   <exec_depend>ems_msgs</exec_depend>
   <exec_depend>ems_sim</exec_depend>
   <exec_depend>python3-pymodbus</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
+  <exec_depend>ament_index_python</exec_depend>
+  <exec_depend>ems_core</exec_depend>
+  <exec_depend>python3-numpy</exec_depend>
   <export>
     <build_type>ament_python</build_type>
   </export>

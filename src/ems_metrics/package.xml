@@ -8,6 +8,9 @@
   <license>Apache-2.0</license>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>ems_msgs</exec_depend>
+  <exec_depend>ems_core</exec_depend>
+  <exec_depend>python3-numpy</exec_depend>
+  <exec_depend>python3-scipy</exec_depend>
   <export>
     <build_type>ament_python</build_type>
   </export>

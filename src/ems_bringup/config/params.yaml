@@ -1,27 +1,50 @@
-# One params file for every node of the EMS graph and for the `ems` command (DESIGN.md section 6).
-# Keys below are the standard `--set` keys; node-specific paths are filled in by `ems run`.
+# Every standard key at its default, as ems_core/settings.py's params_yaml() writes it.
+# The same file serves `ems run --config` and every node's --params-file.
 /**:
   ros__parameters:
-    phase: "3"                 # CityLearn 2022 phase: 1, 2, 3 or all
-    buildings: ""              # comma-separated ids, e.g. "11,12"; empty = all of the phase
-    start_step: 0              # first hour of the run (an uncontrolled hour, as in CityLearn)
-    hours: 8760                # hours simulated
-    v_f: 1                     # forecast revision period [h]
-    v_o: 1                     # re-optimisation period [h], v_o <= v_f
-    horizon: 24                # optimiser horizon H [h]
-    forecast: "point"          # point | scenarios | perfect | replay
-    generator: "gaussian_proportional"  # with forecast=scenarios: gaussian_proportional (the study's) | residual_trajectories | perfect
-    n_scenarios: 75            # N equiprobable scenarios (forecast=scenarios)
-    switching_costs: true      # lambda = 0.5 when true, 0 when false
-    solver: "piqp"             # CasADi solver plugin: piqp (default, fastest exact) or ipopt
+    # CityLearn 2022 phase: 1, 2, 3 or all
+    phase: "3"
+    # comma-separated building ids, e.g. 11,12; empty: all of the phase
+    buildings: ""
+    # first hour of the run (uncontrolled, as in CityLearn) [h] (>= 0)
+    start_step: 0
+    # hours simulated [h] (>= 2)
+    hours: 8760
+    # seed of every random draw (training, scenarios) (>= 0)
     seed: 0
-    plan_timeout_s: 30.0       # lock-step wait for a plan before the fallback [s wall]
-    solve_budget_s: 0.0        # a solve slower than this [s] is not applied (the fallback acts); 0 = no budget
-    model_efficiency: 0.9110434  # one-way efficiency the FHC plans with (sqrt 0.83); 0 = from the community
-    plant_iterations: 0        # plant-aware FHC: re-solves with the plan's power-dependent efficiency (0 = constant)
-    bag_split_mb: 0            # start a new bag file past this size [MB]; 0 = one file
-    replay_bag: ""             # forecast=replay: issue the forecasts recorded in this bag (ems replay sets it)
-    adaptive_revision_kwh: 0.0 # adaptive commitment (v_o = 1): re-solve only when the forecast moved by more [kWh]; 0 = off
-    adaptive_max_v: 12         # ... or when the committed plan is this many hours old
-    model_path: ""             # trained forecaster; empty = the default under models/
-    revision_blend: 0.0        # stability-aware revision: weight of the previous issue at the last lead (0 = off)
+    # start a new bag file past this size; 0: one file [MB] (>= 0)
+    bag_split_mb: 0.0
+    # forecast revision period [h] (>= 1)
+    v_f: 1
+    # what the forecaster issues (one of point, scenarios, perfect, replay)
+    forecast: "point"
+    # scenario generator (forecast=scenarios); gaussian_proportional is the study's (one of gaussian_proportional, residual_trajectories, perfect)
+    generator: "gaussian_proportional"
+    # equiprobable scenarios per forecast (forecast=scenarios) (>= 1)
+    n_scenarios: 75
+    # trained forecaster; empty: the cached default
+    model_path: ""
+    # stability-aware revision: weight of the previous issue at the last lead; 0: off (>= 0; < 1)
+    revision_blend: 0.0
+    # forecast=replay: issue the forecasts recorded in this bag
+    replay_bag: ""
+    # re-optimisation (commitment) period, <= v_f and <= horizon [h] (>= 1)
+    v_o: 1
+    # optimiser horizon H [h] (>= 1)
+    horizon: 24
+    # ramping term in the objective (lambda 0.5, else 0)
+    switching_costs: true
+    # CasADi solver plugin (one of piqp, ipopt)
+    solver: "piqp"
+    # one-way efficiency the FHC plans with (sqrt 0.83: CityLearn's below 30 % of rated power); 0: the square root of the community's round trip (>= 0; <= 1)
+    model_efficiency: 0.9110434
+    # plant-aware FHC: re-solves with the plan's power-dependent efficiency; 0: off (>= 0)
+    plant_iterations: 0
+    # a solve slower than this is not applied (the fallback acts); 0: no budget [s] (>= 0)
+    solve_budget_s: 0.0
+    # lock-step wait for a plan before the fallback [s wall] (> 0)
+    plan_timeout_s: 30.0
+    # adaptive commitment (v_o = 1): re-solve only when the forecast moved by more; 0: off [kWh] (>= 0)
+    adaptive_revision_kwh: 0.0
+    # adaptive commitment: ... or when the plan is this old [h] (>= 1)
+    adaptive_max_v: 12

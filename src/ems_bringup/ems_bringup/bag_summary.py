@@ -1,16 +1,20 @@
 """What the run's bag says: message counts, the last metrics report, the forecasts of the fan chart
-and the revision plot, and the optimiser's solve times."""
+and the revision plot, and the optimiser's solve times.
+"""
+
 from __future__ import annotations
 
 import pathlib
 
 import numpy as np
+
 from ems_sim.bag import ems_typestore, read_bag
 
 from .report import is_fan_origin
 
 
 def read_run_bag(path: pathlib.Path, start: int, fan_hours: list[int] | None = None) -> dict:
+    """What a run's report needs from its bag: counts, last metrics, forecasts, solve times."""
     store = ems_typestore()
     metrics, metrics_step, forecasts, points, counts = {}, -1, {}, {}, {}
     solve_s, n_solves = 0.0, 0
@@ -27,10 +31,24 @@ def read_run_bag(path: pathlib.Path, start: int, fan_hours: list[int] | None = N
             n_solves += 1
         elif m.topic == "/ems/forecast":
             msg = store.deserialize_cdr(m.data, m.msgtype)
-            points[int(msg.origin_step)] = np.asarray(msg.point).reshape(len(msg.building_ids), int(msg.horizon))
-            if not (int(msg.origin_step) in fan_hours if fan_hours else is_fan_origin(int(msg.origin_step), start)):
+            points[int(msg.origin_step)] = np.asarray(msg.point).reshape(
+                len(msg.building_ids), int(msg.horizon)
+            )
+            if not (
+                int(msg.origin_step) in fan_hours
+                if fan_hours
+                else is_fan_origin(int(msg.origin_step), start)
+            ):
                 continue
             forecasts[int(msg.origin_step)] = np.asarray(msg.scenarios).reshape(
-                int(msg.n_scenarios), len(msg.building_ids), int(msg.horizon))
-    return {"metrics": metrics, "metrics_step": metrics_step, "forecasts": forecasts, "points": points, "counts": counts,
-            "solve_s": solve_s, "n_solves": n_solves}
+                int(msg.n_scenarios), len(msg.building_ids), int(msg.horizon)
+            )
+    return {
+        "metrics": metrics,
+        "metrics_step": metrics_step,
+        "forecasts": forecasts,
+        "points": points,
+        "counts": counts,
+        "solve_s": solve_s,
+        "n_solves": n_solves,
+    }

@@ -1,8 +1,11 @@
 """The closed loop as a ROS 2 graph: each node its own process, started, watched and stopped here.
 
 The processes are the installed executables (what ``ros2 run <pkg> <exe>`` starts), all given the
-run's params file. ``ems`` itself joins the graph only to follow /clock for the progress bar.
+run's params file, in the run's namespace (``/`` or e.g. ``/site_a``: the nodes' topic names are
+relative, and ``/clock`` is remapped into the namespace, so several sites share one DDS domain).
+``ems`` itself joins the graph only to follow the clock for the progress bar.
 """
+
 from __future__ import annotations
 
 import os
@@ -23,10 +26,11 @@ NODES = (  # package, executable; the clock owner (community) last, so it finds 
 
 
 class GraphError(RuntimeError):
-    pass
+    """The node graph cannot start or a node failed; the message says which and why."""
 
 
 def executable(package: str, name: str) -> str:
+    """The path of a package's installed executable; GraphError if it is missing."""
     from ament_index_python.packages import get_package_prefix
 
     path = pathlib.Path(get_package_prefix(package)) / "lib" / package / name
@@ -36,6 +40,9 @@ def executable(package: str, name: str) -> str:
 
 
 def graph_env() -> dict:
+    """The node processes' environment: localhost discovery, Fast DDS, unbuffered output, and a
+    DDS domain of the run's own unless one is set.
+    """
     env = dict(os.environ)
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     env.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
@@ -45,9 +52,25 @@ def graph_env() -> dict:
     return env
 
 
+def namespace_args(namespace: str) -> list[str]:
+    """The ``--ros-args`` that put a node in ``namespace`` with its sim clock there too."""
+    ns = "/" + namespace.strip("/")
+    if (
+        not all(part.isidentifier() for part in ns.strip("/").split("/") if part)
+        or "//" in namespace
+    ):
+        raise GraphError(f"namespace: {namespace!r} is not a ROS namespace (e.g. /site_a)")
+    return ["-r", f"__ns:={ns}", "-r", "/clock:=clock"]
+
+
 def write_node_params(out: pathlib.Path, params: dict) -> pathlib.Path:
+    """Write the nodes' params file (the run's params, on sim time) into ``out``; its path."""
     path = out / "node_params.yaml"
-    path.write_text(yaml.safe_dump({"/**": {"ros__parameters": {**params, "use_sim_time": True}}}, sort_keys=False))
+    path.write_text(
+        yaml.safe_dump(
+            {"/**": {"ros__parameters": {**params, "use_sim_time": True}}}, sort_keys=False
+        )
+    )
     return path
 
 
@@ -64,10 +87,19 @@ def _stop(procs: dict, timeout_s: float = 10.0) -> None:
             p.wait()
 
 
-def run_graph_processes(params_file: pathlib.Path, log_dir: pathlib.Path, hours: int, start: int,
-                        progress: bool = True, env: dict | None = None, nodes=NODES,
-                        wrap: dict[str, list[str]] | None = None, max_restarts: int = 3,
-                        resume_owner=None) -> dict:
+def run_graph_processes(
+    params_file: pathlib.Path,
+    log_dir: pathlib.Path,
+    hours: int,
+    start: int,
+    progress: bool = True,
+    env: dict | None = None,
+    nodes=NODES,
+    wrap: dict[str, list[str]] | None = None,
+    max_restarts: int = 3,
+    resume_owner=None,
+    namespace: str = "/",
+) -> dict:
     """Start the nodes (default: all four), follow /clock, return when the clock owner (the last
     node) has finished.
 
@@ -78,7 +110,9 @@ def run_graph_processes(params_file: pathlib.Path, log_dir: pathlib.Path, hours:
     extra ``--ros-args`` to resume it with (e.g. the bag to resume from); None ends the run.
     ``wrap`` maps a node name to a command prefix it is started under, e.g.
     ``{"community_node": ["ip", "netns", "exec", "host1"]}`` to run it in a network namespace.
+    ``namespace``: the ROS namespace every node runs in.
     """
+    ros_args = namespace_args(namespace)
     env = env or graph_env()
     log_dir.mkdir(parents=True, exist_ok=True)
     procs, logs, restarts = {}, {}, []
@@ -86,13 +120,34 @@ def run_graph_processes(params_file: pathlib.Path, log_dir: pathlib.Path, hours:
 
     def launch(package: str, name: str, extra: tuple = ()) -> None:
         procs[name] = subprocess.Popen(
-            [*(wrap or {}).get(name, []), executable(package, name), "--ros-args", "--params-file", str(params_file),
-             *extra], env=env, stdout=logs[name], stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+            [
+                *(wrap or {}).get(name, []),
+                executable(package, name),
+                "--ros-args",
+                *ros_args,
+                "--params-file",
+                str(params_file),
+                *extra,
+            ],
+            env=env,
+            stdout=logs[name],
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+        )
 
     def restarted(package: str, name: str, code: int, extra: tuple = ()) -> None:
-        restarts.append({"node": name, "exit_code": code, "hour": follower.hour,
-                         "wall_s": round(time.perf_counter() - t0, 2)})
-        print(f"ems: {name} exited with code {code} at hour {follower.hour}: restarting it", file=sys.stderr)
+        restarts.append(
+            {
+                "node": name,
+                "exit_code": code,
+                "hour": follower.hour,
+                "wall_s": round(time.perf_counter() - t0, 2),
+            }
+        )
+        print(
+            f"ems: {name} exited with code {code} at hour {follower.hour}: restarting it",
+            file=sys.stderr,
+        )
         logs[name].write(f"\n--- ems: exited with code {code}, restarted ---\n")
         logs[name].flush()
         launch(package, name, extra)
@@ -101,13 +156,21 @@ def run_graph_processes(params_file: pathlib.Path, log_dir: pathlib.Path, hours:
         for package, name in nodes:
             logs[name] = open(log_dir / f"{name}.log", "w")
             launch(package, name)
-        owner_package, owner = nodes[-1]  # the clock owner (community or bag player): the run ends with it
-        with _ClockFollower(env, total=hours, start=start, enabled=True, show=progress) as follower:
+        owner_package, owner = nodes[
+            -1
+        ]  # the clock owner (community or bag player): the run ends with it
+        with _ClockFollower(
+            env, total=hours, start=start, enabled=True, show=progress, namespace=namespace
+        ) as follower:
             while True:
                 code = procs[owner].poll()
                 if code is not None:
                     n = sum(r["node"] == owner for r in restarts)
-                    extra = resume_owner(n) if code != 0 and resume_owner and n < max_restarts else None
+                    extra = (
+                        resume_owner(n)
+                        if code != 0 and resume_owner and n < max_restarts
+                        else None
+                    )
                     if extra is None:
                         break
                     restarted(owner_package, owner, code, tuple(extra))
@@ -116,8 +179,10 @@ def run_graph_processes(params_file: pathlib.Path, log_dir: pathlib.Path, hours:
                     if code is None:
                         continue
                     if sum(r["node"] == name for r in restarts) >= max_restarts:
-                        raise GraphError(f"{name} exited with code {code} {max_restarts + 1} times "
-                                         f"(see {log_dir / (name + '.log')})")
+                        raise GraphError(
+                            f"{name} exited with code {code} {max_restarts + 1} times "
+                            f"(see {log_dir / (name + '.log')})"
+                        )
                     restarted(package, name, code)
                 follower.poll(0.2)
         code = procs[owner].returncode
@@ -132,30 +197,46 @@ def run_graph_processes(params_file: pathlib.Path, log_dir: pathlib.Path, hours:
 
 class _ClockFollower:
     """Follows /clock in a small rclpy context of this process: the sim hour (for the supervisor's
-    record) and, when ``show``, a tqdm bar."""
+    record) and, when ``show``, a tqdm bar.
+    """
 
-    def __init__(self, env: dict, total: int, start: int, enabled: bool, show: bool = True):
+    def __init__(
+        self,
+        env: dict,
+        total: int,
+        start: int,
+        enabled: bool,
+        show: bool = True,
+        namespace: str = "/",
+    ):
         self.env, self.total, self.start, self.enabled = env, total, start, enabled
+        self.namespace = "/" + namespace.strip("/")
         self.show = show
         self.hour = None  # the newest sim hour seen on /clock
 
     def __enter__(self):
         from tqdm import tqdm
 
-        self.bar = tqdm(total=self.total, desc="ems graph", unit="h", disable=not self.show, file=sys.stderr)
+        self.bar = tqdm(
+            total=self.total, desc="ems graph", unit="h", disable=not self.show, file=sys.stderr
+        )
         self.node = None
         if not self.enabled:
             return self
-        os.environ.update({k: self.env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
+        os.environ.update(
+            {k: self.env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")}
+        )
         import rclpy
         from rosgraph_msgs.msg import Clock
 
         self.context = rclpy.context.Context()
         rclpy.init(context=self.context)
-        self.node = rclpy.create_node("ems_progress", context=self.context)
+        self.node = rclpy.create_node(
+            "ems_progress", namespace=self.namespace, context=self.context
+        )
         self.executor = rclpy.executors.SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
-        self.node.create_subscription(Clock, "/clock", self._on_clock, 10)
+        self.node.create_subscription(Clock, "clock", self._on_clock, 10)
         return self
 
     def _on_clock(self, msg) -> None:

@@ -7,6 +7,7 @@ in the order the community recorded them, so the result equals what the node pub
 (its last /ems/metrics report is in the bag to compare). The run's horizon comes from the
 forecasts (H_F - v_F + 1), its end from the last observation.
 """
+
 from __future__ import annotations
 
 import pathlib
@@ -28,6 +29,7 @@ def _messages(bag):
 
 
 def run_horizon(bag) -> int:
+    """The run's planning horizon, from the bag's first forecast (H_F - v_F + 1)."""
     for topic, msg in _messages(bag):
         if topic == "/ems/forecast":
             return int(msg.horizon) - (int(msg.next_origin_step) - int(msg.origin_step)) + 1
@@ -60,47 +62,83 @@ def metrics_from_bag(bag: str | pathlib.Path) -> dict:
             report = service.on_observation_msg(msg)
             hour = int(msg.step) - 1
             day_start = hour if day_start is None else day_start
-            uncontrollable = np.asarray(msg.non_shiftable_load_kwh) - np.asarray(msg.solar_generation_kwh)
-            day_kpis.update(np.asarray(msg.net_consumption_kwh, float), uncontrollable,
-                            msg.previous_price_per_kwh, msg.previous_carbon_kg_per_kwh)
+            uncontrollable = np.asarray(msg.non_shiftable_load_kwh) - np.asarray(
+                msg.solar_generation_kwh
+            )
+            day_kpis.update(
+                np.asarray(msg.net_consumption_kwh, float),
+                uncontrollable,
+                msg.previous_price_per_kwh,
+                msg.previous_carbon_kg_per_kwh,
+            )
             if (hour + 1 - day_start) % DAY == 0 or msg.done:
-                rows.append({"day": len(rows), "first_hour": hour + 1 - day_kpis.hours, "hours": day_kpis.hours,
-                             **{k: v for k, v in day_kpis.result().items() if not k.endswith(("_raw", "_no_battery"))},
-                             "cumulative_score": report.get("score", np.nan),
-                             "cumulative_mae": report.get("mae", np.nan)})
+                rows.append(
+                    {
+                        "day": len(rows),
+                        "first_hour": hour + 1 - day_kpis.hours,
+                        "hours": day_kpis.hours,
+                        **{
+                            k: v
+                            for k, v in day_kpis.result().items()
+                            if not k.endswith(("_raw", "_no_battery"))
+                        },
+                        "cumulative_score": report.get("score", np.nan),
+                        "cumulative_mae": report.get("mae", np.nan),
+                    }
+                )
                 day_kpis = KpiTracker()
-    return {"final": service.report(), "online": online, "online_step": online_step,
-            "daily": pd.DataFrame(rows)}
+    return {
+        "final": service.report(),
+        "online": online,
+        "online_step": online_step,
+        "daily": pd.DataFrame(rows),
+    }
 
 
 def timeseries_from_bag(bag: str | pathlib.Path) -> pd.DataFrame:
     """The run's timeseries.csv rebuilt from the observations (hour k-1 in observation k). What the
-    optimiser requested is not in the bag: ``requested_energy_kwh`` is the energy applied."""
+    optimiser requested is not in the bag: ``requested_energy_kwh`` is the energy applied.
+    """
     rows = []
     for topic, msg in _messages(bag):
         if topic != "/ems/observation" or msg.step == 0:
             continue
         load, solar = np.asarray(msg.non_shiftable_load_kwh), np.asarray(msg.solar_generation_kwh)
         for b, bid in enumerate(msg.building_ids):
-            rows.append({"step": int(msg.step) - 1, "building_id": bid, "non_shiftable_load_kwh": load[b],
-                         "solar_generation_kwh": solar[b], "requested_energy_kwh": msg.battery_energy_kwh[b],
-                         "battery_energy_kwh": msg.battery_energy_kwh[b],
-                         "soc_kwh": msg.soc_kwh[b], "net_consumption_kwh": msg.net_consumption_kwh[b],
-                         "net_consumption_no_battery_kwh": load[b] - solar[b],
-                         "price_per_kwh": msg.previous_price_per_kwh,
-                         "carbon_kg_per_kwh": msg.previous_carbon_kg_per_kwh, "plan_status": msg.plan_status})
+            rows.append(
+                {
+                    "step": int(msg.step) - 1,
+                    "building_id": bid,
+                    "non_shiftable_load_kwh": load[b],
+                    "solar_generation_kwh": solar[b],
+                    "requested_energy_kwh": msg.battery_energy_kwh[b],
+                    "battery_energy_kwh": msg.battery_energy_kwh[b],
+                    "soc_kwh": msg.soc_kwh[b],
+                    "net_consumption_kwh": msg.net_consumption_kwh[b],
+                    "net_consumption_no_battery_kwh": load[b] - solar[b],
+                    "price_per_kwh": msg.previous_price_per_kwh,
+                    "carbon_kg_per_kwh": msg.previous_carbon_kg_per_kwh,
+                    "plan_status": msg.plan_status,
+                }
+            )
     if not rows:
         raise ValueError(f"bag: {bag} has no observations after the first hour")
     return pd.DataFrame(rows)
 
 
 def point_forecasts(bag: str | pathlib.Path) -> dict[int, np.ndarray]:
-    """origin -> the point forecast [B, H_F] of every forecast in the bag."""
-    return {int(msg.origin_step): np.asarray(msg.point, float).reshape(len(msg.building_ids), int(msg.horizon))
-            for topic, msg in _messages(bag) if topic == "/ems/forecast"}
+    """Origin -> the point forecast [B, H_F] of every forecast in the bag."""
+    return {
+        int(msg.origin_step): np.asarray(msg.point, float).reshape(
+            len(msg.building_ids), int(msg.horizon)
+        )
+        for topic, msg in _messages(bag)
+        if topic == "/ems/forecast"
+    }
 
 
 def plot_daily(daily: pd.DataFrame, path: pathlib.Path) -> None:
+    """The daily KPIs figure: each day's score and the score so far, then each day's KPIs."""
     import matplotlib
 
     matplotlib.use("Agg")

@@ -1,4 +1,7 @@
-"""What a run leaves in its folder (DESIGN.md section 6): kpis.json, timeseries.csv, config, figures."""
+"""What a run leaves in its folder (docs/design.md section 6): kpis.json,
+timeseries.csv, config, figures.
+"""
+
 from __future__ import annotations
 
 import json
@@ -8,39 +11,55 @@ import numpy as np
 import pandas as pd
 import yaml
 
+from ems_core.status import is_fallback_text
 from ems_metrics.kpis import district_kpis
 
-KPI_KEYS = ("cost", "carbon", "ramping", "one_minus_load_factor", "grid", "score", "score_no_switching")
+KPI_KEYS = (
+    "cost",
+    "carbon",
+    "ramping",
+    "one_minus_load_factor",
+    "grid",
+    "score",
+    "score_no_switching",
+)
 FORECAST_METRICS = ("mae", "mac_v", "mac_h", "es", "sdc_v", "sdc_h", "coverage_80", "coverage_90")
 
 
 def save_config(out: pathlib.Path, cfg: dict) -> pathlib.Path:
+    """Write ``cfg`` as a params file (config.yaml) into ``out``, so the run can be repeated."""
     path = out / "config.yaml"
     path.write_text(yaml.safe_dump({"/**": {"ros__parameters": cfg}}, sort_keys=False))
     return path
 
 
 def kpis_from_timeseries(ts: pd.DataFrame) -> dict:
+    """The district KPIs of a run, recomputed from its timeseries."""
     wide = lambda col: ts.pivot(index="step", columns="building_id", values=col).to_numpy()  # noqa: E731
     hourly = ts.groupby("step")[["price_per_kwh", "carbon_kg_per_kwh"]].first()
-    return district_kpis(wide("net_consumption_kwh"), wide("net_consumption_no_battery_kwh"),
-                         hourly["price_per_kwh"].to_numpy(), hourly["carbon_kg_per_kwh"].to_numpy())
+    return district_kpis(
+        wide("net_consumption_kwh"),
+        wide("net_consumption_no_battery_kwh"),
+        hourly["price_per_kwh"].to_numpy(),
+        hourly["carbon_kg_per_kwh"].to_numpy(),
+    )
 
 
 def fallback_hours(ts: pd.DataFrame) -> int:
     """Hours of a run's timeseries whose battery energy came from the fallback, not a plan."""
-    return int(ts.groupby("step")["plan_status"].first().str.startswith("fallback").sum())
+    return int(ts.groupby("step")["plan_status"].first().map(is_fallback_text).sum())
 
 
 def fallback_reasons(ts: pd.DataFrame) -> dict:
     """Hours per fallback reason (the plan_status of hours that did not apply a plan)."""
     status = ts.groupby("step")["plan_status"].first()
-    return {str(k): int(v) for k, v in status[status.str.startswith("fallback")].value_counts().items()}
+    return {str(k): int(v) for k, v in status[status.map(is_fallback_text)].value_counts().items()}
 
 
 def forecast_summary(report: dict) -> dict:
     """The forecast metrics of the last MetricsReport: effective and issued; MAE by lead and the
-    PIT histogram as lists."""
+    PIT histogram as lists.
+    """
     out = {}
     for group, prefix in (("effective", ""), ("issued", "issued_")):
         summary = {m: report[prefix + m] for m in FORECAST_METRICS if prefix + m in report}
@@ -52,12 +71,21 @@ def forecast_summary(report: dict) -> dict:
 
 def _numbered(report: dict, stem: str) -> list:
     """The values of keys stem + <integer>, in the integers' order."""
-    items = [(k[len(stem):], v) for k, v in report.items() if k.startswith(stem)]
+    items = [(k[len(stem) :], v) for k, v in report.items() if k.startswith(stem)]
     return [v for _, v in sorted((int(i), v) for i, v in items if i.isdigit())]
 
 
-def write_outputs(out: pathlib.Path, cfg: dict, ts: pd.DataFrame, report: dict, timings: dict,
-                  mode: str, forecasts: dict | None = None, points: dict | None = None) -> dict:
+def write_outputs(
+    out: pathlib.Path,
+    cfg: dict,
+    ts: pd.DataFrame,
+    report: dict,
+    timings: dict,
+    mode: str,
+    forecasts: dict | None = None,
+    points: dict | None = None,
+) -> dict:
+    """Write a run's folder (timeseries.csv, kpis.json, config.yaml, figures); its kpis.json."""
     out.mkdir(parents=True, exist_ok=True)
     ts.to_csv(out / "timeseries.csv", index=False, float_format="%.17g")
     kpis = kpis_from_timeseries(ts)

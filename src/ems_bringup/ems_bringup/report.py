@@ -1,6 +1,8 @@
 """A run's figures: report.png (net load with and without the EMS, SOC, a forecast fan chart, the
 KPIs), revisions.png (how the forecasts of a few target hours were revised as they came closer)
-and, for scenario forecasts, calibration.png (PIT histograms, interval coverage)."""
+and, for scenario forecasts, calibration.png (PIT histograms, interval coverage).
+"""
+
 from __future__ import annotations
 
 import matplotlib
@@ -13,14 +15,22 @@ FAN_EVERY_H = 12  # the fan chart shows the forecasts issued every 12 h from the
 
 
 def is_fan_origin(origin: int, start: int) -> bool:
+    """Whether the fan chart shows the forecast issued at ``origin`` by a run from ``start``."""
     return (origin - start) % FAN_EVERY_H == 0
 
 
-def plot_figures(out, ts, result, forecasts: dict | None = None, points: dict | None = None,
-                 fan_hours: list[int] | None = None) -> None:
+def plot_figures(
+    out,
+    ts,
+    result,
+    forecasts: dict | None = None,
+    points: dict | None = None,
+    fan_hours: list[int] | None = None,
+) -> None:
     """Every figure of a run folder. forecasts: origin -> [N, B, H_F] for the fan chart (origins
     ``fan_hours``, default every 12 h of the week shown); points: origin -> [B, H_F] for the
-    revision plot (left out when not given)."""
+    revision plot (left out when not given).
+    """
     plot_report(out / "report.png", ts, result, forecasts, fan_hours=fan_hours)
     if points:
         plot_revisions(out / "revisions.png", ts, points)
@@ -28,8 +38,17 @@ def plot_figures(out, ts, result, forecasts: dict | None = None, points: dict | 
         (out / "calibration.png").unlink(missing_ok=True)  # a point run: no calibration to show
 
 
-def plot_report(path, ts, result, forecasts: dict | None = None, week_start: int | None = None,
-                fan_hours: list[int] | None = None) -> None:
+def plot_report(
+    path,
+    ts,
+    result,
+    forecasts: dict | None = None,
+    week_start: int | None = None,
+    fan_hours: list[int] | None = None,
+) -> None:
+    """report.png: a week of district net load with and without the EMS, SOC, a forecast fan
+    chart, and the KPIs.
+    """
     district = ts.groupby("step")[["net_consumption_kwh", "net_consumption_no_battery_kwh"]].sum()
     steps = district.index.to_numpy()
     if week_start is None:
@@ -41,24 +60,35 @@ def plot_report(path, ts, result, forecasts: dict | None = None, week_start: int
 
     fig, axes = plt.subplots(2, 2, figsize=(15, 9), constrained_layout=True)
     ax = axes[0, 0]
-    ax.plot(steps[week], district["net_consumption_no_battery_kwh"].to_numpy()[week], label="no battery", color="0.6")
-    ax.plot(steps[week], district["net_consumption_kwh"].to_numpy()[week], label="with EMS", color="C0")
+    ax.plot(
+        steps[week],
+        district["net_consumption_no_battery_kwh"].to_numpy()[week],
+        label="no battery",
+        color="0.6",
+    )
+    ax.plot(
+        steps[week], district["net_consumption_kwh"].to_numpy()[week], label="with EMS", color="C0"
+    )
     ax.set(title="District net consumption (one week)", xlabel="hour", ylabel="kWh")
     ax.axhline(0, color="k", lw=0.5)
     ax.legend()
 
     ax = axes[0, 1]
     soc = ts.pivot(index="step", columns="building_id", values="soc_kwh")
-    soc.loc[week_start:week_start + 167].plot(ax=ax, lw=1)
+    soc.loc[week_start : week_start + 167].plot(ax=ax, lw=1)
     ax.legend(fontsize=7, ncol=4, loc="upper right")
     ax.set(title="State of charge per building (same week)", xlabel="hour", ylabel="kWh")
 
     ax = axes[1, 0]
-    actual = (ts.groupby("step")["net_consumption_no_battery_kwh"].sum())
-    ax.plot(actual.loc[week_start:week_start + 167], color="k", lw=1.5, label="actual")
+    actual = ts.groupby("step")["net_consumption_no_battery_kwh"].sum()
+    ax.plot(actual.loc[week_start : week_start + 167], color="k", lw=1.5, label="actual")
     if forecasts:
-        origins = sorted(o for o in forecasts if week_start <= o < week_start + 168
-                         and (o in fan_hours if fan_hours else is_fan_origin(o, week_start)))
+        origins = sorted(
+            o
+            for o in forecasts
+            if week_start <= o < week_start + 168
+            and (o in fan_hours if fan_hours else is_fan_origin(o, week_start))
+        )
         for i, o in enumerate(origins):
             fc = np.asarray(forecasts[o])  # [N, B, L]
             district_fc = fc.sum(axis=1)
@@ -68,8 +98,11 @@ def plot_report(path, ts, result, forecasts: dict | None = None, week_start: int
                 lo, hi = np.quantile(district_fc, [0.1, 0.9], axis=0)
                 ax.fill_between(hours, lo, hi, color=color, alpha=0.2)
             ax.plot(hours, np.median(district_fc, axis=0), color=color, lw=1)
-    ax.set(title=f"District uncontrollable net load: forecasts issued every {FAN_EVERY_H} h", xlabel="hour",
-           ylabel="kWh")
+    ax.set(
+        title=f"District uncontrollable net load: forecasts issued every {FAN_EVERY_H} h",
+        xlabel="hour",
+        ylabel="kWh",
+    )
     ax.legend()
 
     ax = axes[1, 1]
@@ -80,22 +113,28 @@ def plot_report(path, ts, result, forecasts: dict | None = None, week_start: int
     for i, n in enumerate(names):
         ax.text(kpis[n], i, f" {kpis[n]:.4f}", va="center")
     mae = result["forecast"]["effective"].get("mae")
-    ax.set(title=f"KPIs (1 = no battery)   score {kpis['score']:.4f}" + (f", MAE {mae:.3f} kWh" if mae else ""),
-           xlim=(0, max(1.2, max(kpis.values()) * 1.15)))
+    ax.set(
+        title=f"KPIs (1 = no battery)   score {kpis['score']:.4f}"
+        + (f", MAE {mae:.3f} kWh" if mae else ""),
+        xlim=(0, max(1.2, max(kpis.values()) * 1.15)),
+    )
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
 def plot_revisions(path, ts, points: dict, targets: list[int] | None = None) -> None:
     """Vertical stability: each target hour's district forecast as issued 1 .. H_F hours ahead,
-    against what happened. points: origin -> point forecast [B, H_F]."""
+    against what happened. points: origin -> point forecast [B, H_F].
+    """
     actual = ts.groupby("step")["net_consumption_no_battery_kwh"].sum()
     origins = sorted(points)
     n_leads = np.asarray(points[origins[0]]).shape[1]
     if targets is None:  # four hours of the middle day, once every origin before them is known
         first = origins[0] + n_leads
         mid = max(first, (origins[0] + origins[-1]) // 2)
-        targets = [t for t in (mid, mid + 6, mid + 12, mid + 18) if t in actual.index and t <= origins[-1]]
+        targets = [
+            t for t in (mid, mid + 6, mid + 12, mid + 18) if t in actual.index and t <= origins[-1]
+        ]
     fig, ax = plt.subplots(figsize=(10, 5), constrained_layout=True)
     for i, t in enumerate(targets):
         leads = [t - o for o in origins if 0 <= t - o < n_leads]
@@ -105,8 +144,11 @@ def plot_revisions(path, ts, points: dict, targets: list[int] | None = None) -> 
         if t in actual.index:
             ax.axhline(actual.loc[t], color=color, ls="--", lw=0.8)
     ax.invert_xaxis()
-    ax.set(title="Forecast revisions of chosen target hours (dashed: actual)", xlabel="lead (hours ahead)",
-           ylabel="district uncontrollable net load, kWh")
+    ax.set(
+        title="Forecast revisions of chosen target hours (dashed: actual)",
+        xlabel="lead (hours ahead)",
+        ylabel="district uncontrollable net load, kWh",
+    )
     ax.legend()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -127,10 +169,19 @@ def plot_calibration(path, result) -> bool:
         pit = np.asarray(summary.get("pit") or [])
         if pit.size:
             centres = (np.arange(pit.size) + 0.5) / pit.size
-            ax.bar(centres + (i - 0.5) * width / pit.size, pit * pit.size, width / pit.size, label=group)
+            ax.bar(
+                centres + (i - 0.5) * width / pit.size,
+                pit * pit.size,
+                width / pit.size,
+                label=group,
+            )
     ax.axhline(1.0, color="k", lw=0.8, ls="--", label="calibrated")
-    ax.set(title="PIT histogram (flat = calibrated; U = too narrow, hump = too wide)", xlabel="PIT",
-           ylabel="density", xlim=(0, 1))
+    ax.set(
+        title="PIT histogram (flat = calibrated; U = too narrow, hump = too wide)",
+        xlabel="PIT",
+        ylabel="density",
+        xlim=(0, 1),
+    )
     ax.legend()
     ax = axes[1]
     nominal = {"coverage_80": 0.8, "coverage_90": 0.9}
@@ -140,8 +191,12 @@ def plot_calibration(path, result) -> bool:
         ax.bar(x + (i - 0.5) * 0.35, values, 0.35, label=group)
     ax.scatter(x, list(nominal.values()), color="k", marker="_", s=800, zorder=3, label="nominal")
     es = groups["effective"].get("es")
-    ax.set(title="Interval coverage" + (f"   (ES {es:.3f})" if es is not None else ""),
-           xticks=x, xticklabels=["10-90 %", "5-95 %"], ylim=(0, 1))
+    ax.set(
+        title="Interval coverage" + (f"   (ES {es:.3f})" if es is not None else ""),
+        xticks=x,
+        xticklabels=["10-90 %", "5-95 %"],
+        ylim=(0, 1),
+    )
     ax.legend()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -151,27 +206,42 @@ def plot_calibration(path, result) -> bool:
 def plot_net_load_comparison(path, runs: dict, week_start: int | None = None) -> None:
     """compare.png: the district net consumption of several runs over one week (no battery in grey)
     and the distribution of hourly ramps over the whole run, e.g. the oracle against the EMS,
-    with and without switching costs. ``runs`` maps a label to a run's timeseries DataFrame."""
-    district = {label: ts.groupby("step")[["net_consumption_kwh", "net_consumption_no_battery_kwh"]].sum()
-                for label, ts in runs.items()}
+    with and without switching costs. ``runs`` maps a label to a run's timeseries DataFrame.
+    """
+    district = {
+        label: ts.groupby("step")[["net_consumption_kwh", "net_consumption_no_battery_kwh"]].sum()
+        for label, ts in runs.items()
+    }
     first = next(iter(district.values()))
     steps = first.index.to_numpy()
     if week_start is None:
         week_start = int(steps[len(steps) // 2])
     week = slice(week_start, week_start + 167)
-    fig, axes = plt.subplots(1, 2, figsize=(16, 5), gridspec_kw={"width_ratios": [2.2, 1]}, constrained_layout=True)
+    fig, axes = plt.subplots(
+        1, 2, figsize=(16, 5), gridspec_kw={"width_ratios": [2.2, 1]}, constrained_layout=True
+    )
     ax = axes[0]
-    ax.plot(first.loc[week, "net_consumption_no_battery_kwh"], color="0.65", lw=2, label="no battery")
+    ax.plot(
+        first.loc[week, "net_consumption_no_battery_kwh"], color="0.65", lw=2, label="no battery"
+    )
     for label, frame in district.items():
         ax.plot(frame.loc[week, "net_consumption_kwh"], lw=1.2, label=label)
     ax.axhline(0, color="k", lw=0.5)
-    ax.set(title=f"District net consumption, hours {week_start}-{week_start + 167}", xlabel="hour", ylabel="kWh")
+    ax.set(
+        title=f"District net consumption, hours {week_start}-{week_start + 167}",
+        xlabel="hour",
+        ylabel="kWh",
+    )
     ax.legend(fontsize=8)
     ax = axes[1]
     ramps = [np.abs(np.diff(first["net_consumption_no_battery_kwh"].to_numpy()))]
-    ramps += [np.abs(np.diff(frame["net_consumption_kwh"].to_numpy())) for frame in district.values()]
+    ramps += [
+        np.abs(np.diff(frame["net_consumption_kwh"].to_numpy())) for frame in district.values()
+    ]
     ax.boxplot(ramps, showfliers=False)
-    ax.set_xticks(range(1, len(ramps) + 1), ["no battery", *district], rotation=20, ha="right", fontsize=8)
+    ax.set_xticks(
+        range(1, len(ramps) + 1), ["no battery", *district], rotation=20, ha="right", fontsize=8
+    )
     ax.set(title="Hourly ramp |net_t - net_t-1| over the run (switching)", ylabel="kWh")
     fig.savefig(path, dpi=110)
     plt.close(fig)

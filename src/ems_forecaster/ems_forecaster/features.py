@@ -1,17 +1,18 @@
 """Causal features for the per-lead net-load models.
 
-One function, :meth:`FeatureBuilder.build`, serves both the vectorised training/evaluation path (all
-origins of a year, one lead) and the online path (one origin, all leads), so the two agree by
+One function, :meth:`FeatureBuilder.build`, serves both the vectorised training/evaluation path
+(all origins of a year, one lead) and the online path (one origin, all leads), so the two agree by
 construction.
 
 Causality by construction: a forecast at origin ``k`` may use rows ``0 .. k-1`` only. Every value a
-feature reads is indexed through :func:`_rows`, which takes a *negative* offset relative to the origin
-(``row = k + offset``, ``offset <= -1``) and refuses anything else. Weather at a future target hour
-comes from the 6/12/24 h prediction columns of rows already published (the shortest prediction that
-reaches the target, as a real forecaster would prefer the freshest forecast).
+feature reads is indexed through :func:`_rows`, which takes a *negative* offset relative to the
+origin (``row = k + offset``, ``offset <= -1``) and refuses anything else. Weather at a future
+target hour comes from the 6/12/24 h prediction columns of rows already published (the shortest
+prediction that reaches the target, as a real forecaster would prefer the freshest forecast).
 
 The target of lead ``h`` (1-based) at origin ``k`` is hour ``t = k + h - 1``.
 """
+
 from __future__ import annotations
 
 import math
@@ -19,7 +20,7 @@ import math
 import numpy as np
 
 WINDOW = 168
-"""Rows of history one forecast reads (the same hour one week before the target, 7-day profiles)."""
+"""Rows of history one forecast reads (the same hour a week before the target, 7-day profiles)."""
 
 N_LAGS = 24
 PREDICTION_HORIZONS = (6, 12, 24)
@@ -33,19 +34,38 @@ _CALENDAR = ("month", "hour", "day_type")
 
 FEATURE_NAMES = (
     *(f"net_lag_{j}" for j in range(1, N_LAGS + 1)),
-    "load_lag_1", "solar_lag_1", "net_mean_24h", "net_std_24h", "net_mean_168h", "load_mean_168h",
+    "load_lag_1",
+    "solar_lag_1",
+    "net_mean_24h",
+    "net_std_24h",
+    "net_mean_168h",
+    "load_mean_168h",
     "pv_per_irradiance_168h",
     *(f"{v}_now" for v in WEATHER_VARIABLES),
-    "net_same_hour_1d", "net_same_hour_2d", "net_same_hour_7d", "net_same_hour_mean_7d",
-    "load_same_hour_1d", "load_same_hour_7d", "solar_same_hour_1d", "solar_same_hour_max_7d",
+    "net_same_hour_1d",
+    "net_same_hour_2d",
+    "net_same_hour_7d",
+    "net_same_hour_mean_7d",
+    "load_same_hour_1d",
+    "load_same_hour_7d",
+    "solar_same_hour_1d",
+    "solar_same_hour_max_7d",
     *(f"{v}_target" for v in WEATHER_VARIABLES),
-    "irradiance_target_prev", "irradiance_target_next", "expected_solar_target",
-    "hour_target", "hour_target_sin", "hour_target_cos", "day_type_target", "month",
+    "irradiance_target_prev",
+    "irradiance_target_next",
+    "expected_solar_target",
+    "hour_target",
+    "hour_target_sin",
+    "hour_target_cos",
+    "day_type_target",
+    "month",
 )
 
 
 def _rows(origins: np.ndarray, offsets) -> np.ndarray:
-    """Row indices ``origins + offsets`` (broadcast) for offsets < 0: the one causal gate of this module."""
+    """Row indices ``origins + offsets`` (broadcast) for offsets < 0: the one causal gate of this
+    module.
+    """
     offsets = np.asarray(offsets)
     if offsets.size and offsets.max() >= 0:
         raise ValueError(f"offsets: non-causal offset {int(offsets.max())} (must be < 0)")
@@ -57,13 +77,14 @@ def _past(array: np.ndarray, origins: np.ndarray, offsets) -> np.ndarray:
 
 
 def _same_hour_offset(lead: int, days_back: int = 0) -> int:
-    """Offset of the same hour of day as the target, in the most recent published day (or earlier)."""
+    """Offset of the same hour of day as the target, in the newest published day (or earlier)."""
     days = math.ceil(lead / 24) + days_back
     return lead - 1 - 24 * days
 
 
 ENERGY_FEATURES = tuple(
-    name for name in FEATURE_NAMES
+    name
+    for name in FEATURE_NAMES
     if name.startswith(("net_", "load_", "solar_", "expected_")) and name != "load_mean_168h"
 )
 """Per-building kWh features; the model divides them (and the target) by ``load_mean_168h``."""
@@ -73,33 +94,38 @@ LEVEL_FEATURE = "load_mean_168h"
 class FeatureBuilder:
     """Builds the feature matrix for given origins and leads from [rows, building] history arrays.
 
-    ``exogenous_names`` locates the weather and calendar columns by name, so the exogenous column order
-    of the caller does not matter.
+    ``exogenous_names`` locates the weather and calendar columns by name, so the exogenous column
+    order of the caller does not matter.
     """
 
     def __init__(self, exogenous_names):
         self.exogenous_names = tuple(exogenous_names)
         index = {name: i for i, name in enumerate(self.exogenous_names)}
-        required = list(WEATHER_VARIABLES) + list(_CALENDAR) + [
-            f"{v}_predicted_{h}h" for v in WEATHER_VARIABLES for h in PREDICTION_HORIZONS
-        ]
+        required = (
+            list(WEATHER_VARIABLES)
+            + list(_CALENDAR)
+            + [f"{v}_predicted_{h}h" for v in WEATHER_VARIABLES for h in PREDICTION_HORIZONS]
+        )
         missing = [name for name in required if name not in index]
         if missing:
             raise ValueError(f"exogenous_names: missing {', '.join(missing)}")
         self._actual = {v: index[v] for v in WEATHER_VARIABLES}
         self._predicted = {
-            (v, h): index[f"{v}_predicted_{h}h"] for v in WEATHER_VARIABLES for h in PREDICTION_HORIZONS
+            (v, h): index[f"{v}_predicted_{h}h"]
+            for v in WEATHER_VARIABLES
+            for h in PREDICTION_HORIZONS
         }
         self._calendar = {c: index[c] for c in _CALENDAR}
         self.names = FEATURE_NAMES
 
     # ---------------------------------------------------------------- build
     def build(self, load, solar, exogenous, origins, leads) -> np.ndarray:
-        """Features [len(leads), len(origins), B, F] from load, solar [rows, B] and exogenous [rows, F].
+        """Features [len(leads), len(origins), B, F] from load, solar [rows, B] and exogenous
+        [rows, F].
 
-        Needs ``WINDOW <= origin <= rows`` for every origin; rows at and after each origin are never read.
-        Vectorised over origins and leads alike: training calls it with every origin and one lead, the
-        online forecaster with one origin and every lead.
+        Needs ``WINDOW <= origin <= rows`` for every origin; rows at and after each origin are
+        never read. Vectorised over origins and leads alike: training calls it with every origin
+        and one lead, the online forecaster with one origin and every lead.
         """
         load = np.asarray(load, dtype=float)
         solar = np.asarray(solar, dtype=float)
@@ -117,7 +143,7 @@ class FeatureBuilder:
         return np.stack([np.broadcast_to(columns[name], shape) for name in self.names], axis=-1)
 
     def _origin_columns(self, net, load, solar, exogenous, origins) -> dict[str, np.ndarray]:
-        """Columns that do not depend on the lead: [O, B] per building, [O, 1] shared by buildings."""
+        """Columns independent of the lead: [O, B] per building, [O, 1] shared by buildings."""
         o = origins[:, None]
         lags = _past(net, o, -np.arange(1, N_LAGS + 1))  # [O, 24, B]
         week = np.arange(-WINDOW, 0)
@@ -138,16 +164,22 @@ class FeatureBuilder:
         columns.update({f"{v}_now": now[:, self._actual[v], None] for v in WEATHER_VARIABLES})
         return columns
 
-    def _lead_columns(self, net, load, solar, exogenous, origins, leads, base) -> dict[str, np.ndarray]:
+    def _lead_columns(
+        self, net, load, solar, exogenous, origins, leads, base
+    ) -> dict[str, np.ndarray]:
         """Columns of the target hour: [L, O, B] per building, [L, O, 1] shared by buildings."""
         o = origins[None, :]  # [1, O]
         day1 = np.array([_same_hour_offset(h) for h in leads], dtype=np.int64)[:, None]  # [L, 1]
-        week1 = np.array([h - 1 - WINDOW * math.ceil(h / WINDOW) for h in leads], dtype=np.int64)[:, None]
+        week1 = np.array([h - 1 - WINDOW * math.ceil(h / WINDOW) for h in leads], dtype=np.int64)[
+            :, None
+        ]
         days = (day1 - 24 * np.arange(7))[:, None, :]  # [L, 1, 7]
         weather = {v: self._weather_at(exogenous, origins, v, leads) for v in WEATHER_VARIABLES}
         irradiance = weather["diffuse_solar_irradiance"] + weather["direct_solar_irradiance"]
         now = _past(exogenous, origins, -1)
-        hours_ahead = now[None, :, self._calendar["hour"]] - 1 + leads[:, None]  # CityLearn hours run 1..24
+        hours_ahead = (
+            now[None, :, self._calendar["hour"]] - 1 + leads[:, None]
+        )  # CityLearn hours run 1..24
         hour = np.mod(hours_ahead, 24) + 1
         columns = dict(
             net_same_hour_1d=_past(net, o, day1),
@@ -158,14 +190,20 @@ class FeatureBuilder:
             load_same_hour_7d=_past(load, o, week1),
             solar_same_hour_1d=_past(solar, o, day1),
             solar_same_hour_max_7d=_past(solar, o[..., None], days).max(axis=2),
-            irradiance_target_prev=self._irradiance_ahead(exogenous, origins, leads - 1)[..., None],
-            irradiance_target_next=self._irradiance_ahead(exogenous, origins, leads + 1)[..., None],
+            irradiance_target_prev=self._irradiance_ahead(exogenous, origins, leads - 1)[
+                ..., None
+            ],
+            irradiance_target_next=self._irradiance_ahead(exogenous, origins, leads + 1)[
+                ..., None
+            ],
             expected_solar_target=base["pv_per_irradiance_168h"][None] * irradiance[..., None],
             hour_target=hour[..., None],
             hour_target_sin=np.sin(2 * np.pi * hour / 24)[..., None],
             hour_target_cos=np.cos(2 * np.pi * hour / 24)[..., None],
             # Day types 1..7 cycle at midnight (the 2022 data has no holiday type 8).
-            day_type_target=(np.mod(now[None, :, self._calendar["day_type"]] - 1 + hours_ahead // 24, 7) + 1)[..., None],
+            day_type_target=(
+                np.mod(now[None, :, self._calendar["day_type"]] - 1 + hours_ahead // 24, 7) + 1
+            )[..., None],
             month=now[:, self._calendar["month"], None],
         )
         columns.update({f"{v}_target": weather[v][..., None] for v in WEATHER_VARIABLES})
@@ -173,11 +211,15 @@ class FeatureBuilder:
 
     # --------------------------------------------------------------- weather
     def _irradiance(self, rows) -> np.ndarray:
-        return rows[..., self._actual["diffuse_solar_irradiance"]] + rows[..., self._actual["direct_solar_irradiance"]]
+        return (
+            rows[..., self._actual["diffuse_solar_irradiance"]]
+            + rows[..., self._actual["direct_solar_irradiance"]]
+        )
 
     def _irradiance_ahead(self, exogenous, origins, aheads) -> np.ndarray:
-        return (self._weather_at(exogenous, origins, "diffuse_solar_irradiance", aheads)
-                + self._weather_at(exogenous, origins, "direct_solar_irradiance", aheads))
+        return self._weather_at(
+            exogenous, origins, "diffuse_solar_irradiance", aheads
+        ) + self._weather_at(exogenous, origins, "direct_solar_irradiance", aheads)
 
     def _weather_at(self, exogenous, origins, variable, aheads) -> np.ndarray:
         """``variable`` at ``aheads`` [L] hours after row k-1 (<= 0: a published row), [L, O]."""
@@ -186,7 +228,7 @@ class FeatureBuilder:
         return exogenous[_rows(origins[None, :], offsets), np.array(columns)[:, None]]
 
     def _weather_source(self, variable, ahead) -> tuple[int, int]:
-        """(row offset from the origin, column) holding ``variable`` ``ahead`` hours after row k-1."""
+        """(row offset from origin, column) holding ``variable`` ``ahead`` hours after row k-1."""
         if ahead <= 0:
             return ahead - 1, self._actual[variable]
         for horizon in PREDICTION_HORIZONS:

@@ -1,21 +1,20 @@
 """The forecaster node: turns observations into forecasts on the revision schedule."""
+
 from __future__ import annotations
 
 import numpy as np
-import rclpy
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, QoSProfile
 
+from ems_core import settings
+from ems_core.contract import FORECAST, OBSERVATION, publisher, subscription
+from ems_core.node import spin
 from ems_msgs.msg import CommunityObservation, ScenarioForecast
 
 from .factory import make_forecast_service
 
-# DESIGN.md section 3: reliable, keep-last; the latest forecast and plan transient-local.
-STREAM = QoSProfile(depth=100)
-LATCHED = QoSProfile(depth=100, durability=DurabilityPolicy.TRANSIENT_LOCAL)
-
 
 def forecast_msg(fc, building_ids, stamp) -> ScenarioForecast:
+    """The ScenarioForecast message of an issued forecast, for these buildings and stamp."""
     m = ScenarioForecast()
     m.stamp = stamp
     m.origin_step = fc.origin_step
@@ -31,24 +30,44 @@ def forecast_msg(fc, building_ids, stamp) -> ScenarioForecast:
 
 
 class ForecasterNode(Node):
-    def __init__(self):
-        super().__init__("forecaster")
-        p = self.declare_parameters("", [
-            ("phase", "3"), ("buildings", ""), ("start_step", 0), ("v_f", 1), ("horizon", 24),
-            ("forecast", "point"), ("generator", "gaussian_proportional"), ("n_scenarios", 75),
-            ("seed", 0), ("model_path", ""), ("revision_blend", 0.0), ("replay_bag", ""),
-        ])
-        self.service = make_forecast_service({x.name: x.value for x in p})
+    """The forecast service as a ROS node: observations in, forecasts out when it revises."""
+
+    def __init__(self, **node_options):
+        super().__init__("forecaster", **node_options)
+        self.service = make_forecast_service(
+            settings.declare(
+                self,
+                (
+                    "phase",
+                    "buildings",
+                    "start_step",
+                    "v_f",
+                    "horizon",
+                    "forecast",
+                    "generator",
+                    "n_scenarios",
+                    "seed",
+                    "model_path",
+                    "revision_blend",
+                    "replay_bag",
+                ),
+            )
+        )
         self.building_ids = None
-        self.pub = self.create_publisher(ScenarioForecast, "/ems/forecast", LATCHED)
-        self.create_subscription(CommunityObservation, "/ems/observation", self.on_observation, STREAM)
+        self.pub = publisher(self, FORECAST.name)
+        subscription(self, OBSERVATION.name, self.on_observation)
 
     def on_observation(self, msg: CommunityObservation) -> None:
+        """Observation callback: feed the service, publish what it issues; log a rejected one."""
         if msg.done:
             return
         try:
-            fc = self.service.on_observation(msg.step, np.asarray(msg.non_shiftable_load_kwh),
-                                             np.asarray(msg.solar_generation_kwh), np.asarray(msg.exogenous_values))
+            fc = self.service.on_observation(
+                msg.step,
+                np.asarray(msg.non_shiftable_load_kwh),
+                np.asarray(msg.solar_generation_kwh),
+                np.asarray(msg.exogenous_values),
+            )
         except ValueError as exc:
             self.get_logger().error(f"observation {msg.step} rejected: {exc}")
             return
@@ -57,15 +76,8 @@ class ForecasterNode(Node):
 
 
 def main(args=None):
-    rclpy.init(args=args)
-    node = ForecasterNode()
-    try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
+    """Run the forecaster node until shutdown."""
+    spin(ForecasterNode, args)
 
 
 if __name__ == "__main__":

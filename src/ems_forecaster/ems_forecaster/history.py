@@ -1,4 +1,5 @@
 """A bounded rolling buffer of the observations the forecaster has received, one row per hour."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -18,8 +19,8 @@ class HistoryArrays:
 class History:
     """The newest ``window`` hours of per-building load and solar and the exogenous row.
 
-    ``append`` takes hour ``step``'s observation (published at the start of hour ``step + 1``); steps
-    must be consecutive. Invalid input raises ValueError naming the offending field.
+    ``append`` takes hour ``step``'s observation (published at the start of hour ``step + 1``);
+    steps must be consecutive. Invalid input raises ValueError naming the offending field.
     """
 
     def __init__(self, n_buildings: int, exogenous_names, window: int):
@@ -37,9 +38,12 @@ class History:
         self.last_step: int | None = None
 
     def append(self, step: int, load_b, solar_b, exogenous_row) -> None:
+        """Store hour ``step``'s observation, dropping the oldest row when full."""
         step = int(step)
         if self.last_step is not None and step != self.last_step + 1:
-            raise ValueError(f"step: got {step}, expected {self.last_step + 1} (steps must be consecutive)")
+            raise ValueError(
+                f"step: got {step}, expected {self.last_step + 1} (steps must be consecutive)"
+            )
         values = {
             "load_b": _checked("load_b", load_b, self.n_buildings),
             "solar_b": _checked("solar_b", solar_b, self.n_buildings),
@@ -58,7 +62,9 @@ class History:
     def arrays(self) -> HistoryArrays:
         """The stored rows (copies), oldest first."""
         n = self.n_rows
-        return HistoryArrays(self._load[:n].copy(), self._solar[:n].copy(), self._exogenous[:n].copy())
+        return HistoryArrays(
+            self._load[:n].copy(), self._solar[:n].copy(), self._exogenous[:n].copy()
+        )
 
     def padded(self, rows: int) -> HistoryArrays:
         """At least ``rows`` rows: when fewer are stored, the stored block is repeated backwards.
@@ -83,5 +89,7 @@ def _checked(field: str, values, length: int) -> np.ndarray:
     if array.shape != (length,):
         raise ValueError(f"{field}: expected shape ({length},), got {array.shape}")
     if not np.all(np.isfinite(array)):
-        raise ValueError(f"{field}: non-finite value at index {int(np.flatnonzero(~np.isfinite(array))[0])}")
+        raise ValueError(
+            f"{field}: non-finite value at index {int(np.flatnonzero(~np.isfinite(array))[0])}"
+        )
     return array

@@ -1,16 +1,15 @@
 """The point forecaster: one model per lead, each the equal blend of LightGBM and least squares.
 
-A single global model is trained across buildings (rows = origin x building), on the causal features
-of :mod:`ems_forecaster.features`. To transfer to buildings of other sizes, the target and every kWh
-feature are divided by the building's own mean load of the past week (``load_mean_168h``, kept raw
-as a feature too), and predictions multiplied back: this lowered out-of-sample MAE at every lead. After training every booster is rebuilt from its model string, so
-the in-memory model is exactly the one :meth:`NetLoadForecaster.save` writes and ``load`` reads.
+A single global model is trained across buildings (rows = origin x building), on the causal
+features of :mod:`ems_forecaster.features`. To transfer to buildings of other sizes, the target and
+every kWh feature are divided by the building's own mean load of the past week (``load_mean_168h``,
+kept raw as a feature too), and predictions multiplied back: this lowered out-of-sample MAE at
+every lead. After training every booster is rebuilt from its model string, so the in-memory model
+is exactly the one :mod:`ems_forecaster.store` writes and reads.
 """
+
 from __future__ import annotations
 
-import os
-import pathlib
-import pickle
 from typing import Protocol
 
 import lightgbm as lgb
@@ -19,7 +18,6 @@ from tqdm.auto import tqdm
 
 from .features import ENERGY_FEATURES, LEVEL_FEATURE, WINDOW, FeatureBuilder
 
-_FORMAT = "ems_forecaster.NetLoadForecaster/1"
 LGBM_WEIGHT = 0.5
 MIN_LEVEL_KWH = 0.05  # floor of the normalising level: a building that is nearly idle for a week
 ADAPT_STEP_KWH = 0.02
@@ -35,7 +33,8 @@ AR_RIDGE_KWH2 = 100.0
 
 def load_level(load: np.ndarray, origins) -> np.ndarray:
     """Each building's normalising level at each origin [O, B]: its mean load over the WINDOW hours
-    before the origin (the ``load_mean_168h`` feature), floored at MIN_LEVEL_KWH."""
+    before the origin (the ``load_mean_168h`` feature), floored at MIN_LEVEL_KWH.
+    """
     load = np.asarray(load, dtype=float)
     origins = np.asarray(origins, dtype=np.int64)
     csum = np.vstack([np.zeros((1, load.shape[1])), np.cumsum(load, axis=0)])
@@ -51,13 +50,14 @@ class HistoryArrays(Protocol):
 
 
 class LinearModel:
-    """Least squares with an intercept on standardised features (numpy lstsq: min-norm, no tuning)."""
+    """Least squares with intercept on standardised features (numpy lstsq: min-norm, no tuning)."""
 
     def __init__(self, mean: np.ndarray, scale: np.ndarray, coef: np.ndarray, intercept: float):
         self.mean, self.scale, self.coef, self.intercept = mean, scale, coef, float(intercept)
 
     @classmethod
     def fit(cls, x: np.ndarray, y: np.ndarray) -> "LinearModel":
+        """Fit least squares of ``y`` on the standardised columns of ``x``."""
         mean = x.mean(axis=0)
         scale = x.std(axis=0)
         scale[scale == 0] = 1.0
@@ -66,22 +66,21 @@ class LinearModel:
         return cls(mean, scale, solution[:-1], solution[-1])
 
     def predict(self, x: np.ndarray) -> np.ndarray:
+        """The least-squares prediction for the rows of ``x``."""
         return ((x - self.mean) / self.scale) @ self.coef + self.intercept
-
-    def state(self) -> dict:
-        return {"mean": self.mean, "scale": self.scale, "coef": self.coef, "intercept": self.intercept}
 
 
 class ResidualCorrector:
     """Causal online correction of the blend: a running level of each building's residual.
 
     One value per (origin hour of day, building, lead), i.e. per building, lead and target hour of
-    day. The forecasts issued at origin ``p`` are fully resolved at origin ``p + n_leads`` (their last
-    target is hour ``p + n_leads - 1``); their residuals (actual - blend) then update the values of
-    class ``p mod 24``: ``kind="mean"`` an exponential moving average with weight ``rate`` per day,
-    ``kind="median"`` a sign step of ``rate`` kWh (a running median). The forecast at origin ``o``
-    adds the values of class ``o mod 24``, so it reads residuals of origins ``<= o - n_leads`` only,
-    whose targets are all ``<= o - 1``. The base stays the trained blend.
+    day. The forecasts issued at origin ``p`` are fully resolved at origin ``p + n_leads`` (their
+    last target is hour ``p + n_leads - 1``); their residuals (actual - blend) then update the
+    values of class ``p mod 24``: ``kind="mean"`` an exponential moving average with weight
+    ``rate`` per day, ``kind="median"`` a sign step of ``rate`` kWh (a running median). The
+    forecast at origin ``o`` adds the values of class ``o mod 24``, so it reads residuals of
+    origins ``<= o - n_leads`` only, whose targets are all ``<= o - 1``. The base stays the trained
+    blend.
 
     Phase 3 (buildings 11-17, v=1, switching costs): the median (0.02) had the lower MAE (0.517 vs
     0.526) but the mean the better closed-loop score: 0.8883 without correction, mean at rate
@@ -113,20 +112,27 @@ class RecentResidualTerm:
     """Causal online correction from the most recent errors (spiky loads persist).
 
     Fed every origin ``o`` in order with the base forecast (blend + :class:`ResidualCorrector`)
-    ``base_o`` [B, L] and the newest observed net load ``net[o - 1]`` [B]. Keeps the lead-1 residuals
-    ``r_t = net[t] - base_t[:, 0]`` of the last ``lags`` targets ``t = o-1 .. o-lags`` as the regressors
-    ``x_o`` [B, lags]; lead ``h`` of building ``b`` at origin ``o`` gets ``x_o[b] @ phi[b, h]``.
-    ``phi[b, h]`` is exponentially weighted (factor ``forget`` per origin) ridge least squares on the
-    resolved pairs ``(x_p[b], net[p + h - 1, b] - base_p[b, h - 1])``: at origin ``o`` the pair of origin
-    ``p = o - h`` (target ``o - 1``) is added. So everything read at origin ``o`` is a row ``<= o - 1``.
+    ``base_o`` [B, L] and the newest observed net load ``net[o - 1]`` [B]. Keeps the lead-1
+    residuals ``r_t = net[t] - base_t[:, 0]`` of the last ``lags`` targets ``t = o-1 .. o-lags`` as
+    the regressors ``x_o`` [B, lags]; lead ``h`` of building ``b`` at origin ``o`` gets
+    ``x_o[b] @ phi[b, h]``. ``phi[b, h]`` is exponentially weighted (factor ``forget`` per origin)
+    ridge least squares on the resolved pairs ``(x_p[b], net[p + h - 1, b] - base_p[b, h - 1])``:
+    at origin ``o`` the pair of origin ``p = o - h`` (target ``o - 1``) is added. So everything
+    read at origin ``o`` is a row ``<= o - 1``.
 
-    Phase 3, full year, in-process, PIQP (150 trees): score 0.88163 without it; 3 lags, forget 0.999:
-    one phi shared by the buildings 0.88074; per building, ridge 0.1 / 10 / 30 / 100 kWh^2:
+    Phase 3, full year, in-process, PIQP (150 trees): score 0.88163 without it; 3 lags, forget
+    0.999: one phi shared by the buildings 0.88074; per building, ridge 0.1 / 10 / 30 / 100 kWh^2:
     0.88045 / 0.88036 / 0.88024 / 0.88009 (MAE lead 1 0.4159 -> 0.4057, mean 0.5282 -> 0.5269).
     """
 
-    def __init__(self, n_buildings: int, n_leads: int, lags: int, forget: float = AR_FORGET,
-                 ridge: float = AR_RIDGE_KWH2):
+    def __init__(
+        self,
+        n_buildings: int,
+        n_leads: int,
+        lags: int,
+        forget: float = AR_FORGET,
+        ridge: float = AR_RIDGE_KWH2,
+    ):
         self.n_leads, self.lags = int(n_leads), int(lags)
         self.forget, self.ridge = float(forget), float(ridge)
         b = int(n_buildings)
@@ -137,7 +143,9 @@ class RecentResidualTerm:
         self._past: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # origin -> (base, x)
 
     def step(self, origin: int, base: np.ndarray, net_previous: np.ndarray) -> np.ndarray:
-        """Correction [B, L] to add to ``base`` [B, L] at ``origin``; ``net_previous`` is net[origin-1]."""
+        """Correction [B, L] to add to ``base`` [B, L] at ``origin``; ``net_previous`` is
+        net[origin-1].
+        """
         origin = int(origin)
         newest = self._past.get(origin - 1)
         if newest is not None:
@@ -163,22 +171,35 @@ class RecentResidualTerm:
 class NetLoadForecaster:
     """Forecasts each building's uncontrollable net load (load - solar) for leads 1..n_leads.
 
-    LightGBM is trained with ``deterministic=True``, a fixed seed and a fixed thread count, so two fits
-    with the same seed and data give identical predictions. Prediction runs single-threaded: online
-    calls predict a handful of rows, where thread start-up would dominate. Training defaults to one
-    thread too: the result depends on the thread count (so it is fixed), and OpenMP's busy-waiting made
-    2-thread training many times slower whenever another process shared the 2 cores.
+    LightGBM is trained with ``deterministic=True``, a fixed seed and a fixed thread count, so two
+    fits with the same seed and data give identical predictions. Prediction runs single-threaded:
+    online calls predict a handful of rows, where thread start-up would dominate. Training defaults
+    to one thread too: the result depends on the thread count (so it is fixed), and OpenMP's
+    busy-waiting made 2-thread training many times slower whenever another process shared the 2
+    cores.
 
     Trees per lead (``n_estimators``) were chosen on phase 2 (buildings 6-10: neither the training
-    buildings nor the reported ones), closed loop, full year, v = 1, with switching costs: 150 / 400 /
-    600 / 1000 trees scored 0.80767 / 0.80727 / 0.80701 / 0.80693, at 3.6 / 6.1 / 8.1 / 13.7 ms per
-    online 24-lead forecast. 600 keeps most of the gain at a little over twice the time of 150.
+    buildings nor the reported ones), closed loop, full year, v = 1, with switching costs: 150 /
+    400 / 600 / 1000 trees scored 0.80767 / 0.80727 / 0.80701 / 0.80693, at 3.6 / 6.1 / 8.1 /
+    13.7 ms per online 24-lead forecast. 600 keeps most of the gain at a little over twice the time
+    of 150.
     """
 
-    def __init__(self, n_leads: int, seed: int = 0, n_estimators: int = 600, learning_rate: float = 0.1,
-                 num_leaves: int = 31, min_data_in_leaf: int = 50, feature_fraction: float = 0.8,
-                 num_threads: int = 1, adapt_step: float = ADAPT_STEP_KWH,
-                 adapt_kind: str = ADAPT_KIND, ar_lags: int = AR_LAGS, ar_forget: float = AR_FORGET):
+    def __init__(
+        self,
+        n_leads: int,
+        seed: int = 0,
+        n_estimators: int = 600,
+        learning_rate: float = 0.1,
+        num_leaves: int = 31,
+        min_data_in_leaf: int = 50,
+        feature_fraction: float = 0.8,
+        num_threads: int = 1,
+        adapt_step: float = ADAPT_STEP_KWH,
+        adapt_kind: str = ADAPT_KIND,
+        ar_lags: int = AR_LAGS,
+        ar_forget: float = AR_FORGET,
+    ):
         if n_leads < 1:
             raise ValueError("n_leads: must be >= 1")
         self.n_leads = int(n_leads)
@@ -203,21 +224,43 @@ class NetLoadForecaster:
         self.exogenous_names: tuple[str, ...] | None = None
         self.boosters: list[lgb.Booster] = []
         self.linear: list[LinearModel] = []
+        self.training: dict = {}  # what it was fitted on (recorded in the model file)
 
     # ---------------------------------------------------------------- fit
-    def fit(self, load, solar, exogenous, exogenous_names, progress: bool = True) -> "NetLoadForecaster":
-        """Train on a year of [T, B] load and solar and [T, F] exogenous rows (all origins, all buildings)."""
+    def fit(
+        self,
+        load,
+        solar,
+        exogenous,
+        exogenous_names,
+        progress: bool = True,
+        training: dict | None = None,
+    ) -> "NetLoadForecaster":
+        """Train on a year of [T, B] load and solar and [T, F] exogenous rows (all origins, all
+        buildings).
+
+        ``training`` describes those rows (:func:`ems_forecaster.training.describe`), by default
+        their counts only: a cached model is current only for the data it was fitted on.
+        """
         load, solar, exogenous = (np.asarray(a, dtype=float) for a in (load, solar, exogenous))
         n_rows = load.shape[0]
         if n_rows < WINDOW + self.n_leads:
-            raise ValueError(f"load: {n_rows} rows, need at least {WINDOW + self.n_leads} to train")
+            raise ValueError(
+                f"load: {n_rows} rows, need at least {WINDOW + self.n_leads} to train"
+            )
         self._set_builder(exogenous_names)
         builder = self._builder
         net = load - solar
         self.boosters, self.linear = [], []
-        for lead in tqdm(range(1, self.n_leads + 1), desc="forecaster leads", disable=not progress):
+        counts = {"hours": n_rows, "n_buildings": load.shape[1]}
+        self.training = dict(training) if training else counts
+        for lead in tqdm(
+            range(1, self.n_leads + 1), desc="forecaster leads", disable=not progress
+        ):
             origins = np.arange(WINDOW, n_rows - lead + 1)
-            x = builder.build(load, solar, exogenous, origins, [lead])[0].reshape(-1, len(builder.names))
+            x = builder.build(load, solar, exogenous, origins, [lead])[0].reshape(
+                -1, len(builder.names)
+            )
             x, level = self._normalise(x)
             y = net[origins + lead - 1].reshape(-1) / level
             data = lgb.Dataset(x, y, feature_name=list(builder.names), free_raw_data=True)
@@ -228,21 +271,31 @@ class NetLoadForecaster:
 
     def settings(self) -> dict:
         """Everything that decides what a fit learns (not the learned trees): equal settings and
-        data give the same model, so a cached model with other settings is stale."""
-        return {"n_leads": self.n_leads, "seed": self.seed, "params": self.params,
-                "n_estimators": self.n_estimators, "adapt_step": self.adapt_step,
-                "adapt_kind": self.adapt_kind, "ar_lags": self.ar_lags, "ar_forget": self.ar_forget}
-
-    def recipe(self) -> dict:
-        """The settings but the lead count: models of one recipe are cuts of each other (:meth:`truncated`)."""
-        return {k: v for k, v in self.settings().items() if k != "n_leads"}
+        data give the same model, so a cached model with other settings is stale.
+        """
+        return {
+            "n_leads": self.n_leads,
+            "seed": self.seed,
+            "params": self.params,
+            "n_estimators": self.n_estimators,
+            "adapt_step": self.adapt_step,
+            "adapt_kind": self.adapt_kind,
+            "ar_lags": self.ar_lags,
+            "ar_forget": self.ar_forget,
+        }
 
     @classmethod
     def from_settings(cls, settings: dict) -> "NetLoadForecaster":
         """An untrained model with these :meth:`settings`."""
-        model = cls(settings["n_leads"], seed=settings["seed"], n_estimators=settings["n_estimators"],
-                    adapt_step=settings["adapt_step"], adapt_kind=settings["adapt_kind"],
-                    ar_lags=settings["ar_lags"], ar_forget=settings["ar_forget"])
+        model = cls(
+            settings["n_leads"],
+            seed=settings["seed"],
+            n_estimators=settings["n_estimators"],
+            adapt_step=settings["adapt_step"],
+            adapt_kind=settings["adapt_kind"],
+            ar_lags=settings["ar_lags"],
+            ar_forget=settings["ar_forget"],
+        )
         model.params = dict(settings["params"])
         return model
 
@@ -250,18 +303,26 @@ class NetLoadForecaster:
         """A new, untrained model with the same settings (for cross-fitting)."""
         return self.from_settings(self.settings())
 
-    def truncated(self, n_leads: int) -> "NetLoadForecaster":
-        """This model for leads 1..n_leads only, identical to one trained for ``n_leads``: each lead's
-        booster and least squares are fitted on every origin whose target exists, whatever the lead
-        count, and the online corrections are sized by the lead count when a run starts. So one
-        training serves every shorter lead count (every v_F of a sweep)."""
-        self._require_fitted()
-        if not 1 <= int(n_leads) <= self.n_leads:
-            raise ValueError(f"n_leads: {n_leads} outside the model's 1..{self.n_leads}")
-        model = self.from_settings({**self.settings(), "n_leads": int(n_leads)})
-        model._set_builder(self.exogenous_names)
-        model.boosters, model.linear = self.boosters[:int(n_leads)], self.linear[:int(n_leads)]
+    @classmethod
+    def from_parts(
+        cls, settings: dict, exogenous_names, boosters, linear, training: dict | None = None
+    ) -> "NetLoadForecaster":
+        """A fitted model from its parts (what :mod:`ems_forecaster.store` reads or cuts)."""
+        if not len(boosters) == len(linear) == int(settings["n_leads"]):
+            raise ValueError(
+                f"n_leads: {settings['n_leads']}, but {len(boosters)} boosters and "
+                f"{len(linear)} least squares"
+            )
+        model = cls.from_settings(settings)
+        model._set_builder(exogenous_names)
+        model.boosters, model.linear = list(boosters), list(linear)
+        model.training = dict(training or {})
         return model
+
+    @property
+    def feature_names(self) -> tuple[str, ...]:
+        """The feature columns the boosters and least squares read, in order."""
+        return tuple(self._builder.names)
 
     # ------------------------------------------------------------ predict
     def predict_features(self, features: np.ndarray, leads) -> np.ndarray:
@@ -271,7 +332,9 @@ class NetLoadForecaster:
         if len(leads) != features.shape[0]:
             raise ValueError(f"leads: {len(leads)} given for {features.shape[0]} feature blocks")
         if leads and not 1 <= min(leads) <= max(leads) <= self.n_leads:
-            raise ValueError(f"n_leads: lead {max(leads)} requested, model trained for 1..{self.n_leads}")
+            raise ValueError(
+                f"n_leads: lead {max(leads)} requested, model trained for 1..{self.n_leads}"
+            )
         out = np.empty(features.shape[:-1])
         for i, (lead, x) in enumerate(zip(leads, features)):
             rows = x.reshape(-1, x.shape[-1])
@@ -295,20 +358,23 @@ class NetLoadForecaster:
         self._energy_columns = [self._builder.names.index(n) for n in ENERGY_FEATURES]
 
     def predict(self, history: HistoryArrays, n_leads: int | None = None) -> np.ndarray:
-        """Forecast [B, n_leads] at the origin right after the newest history row (needs WINDOW rows)."""
+        """Forecast [B, n_leads] at the origin right after the newest history row (needs WINDOW
+        rows).
+        """
         n_leads = self.n_leads if n_leads is None else int(n_leads)
         rows = history.load.shape[0]
         leads = np.arange(1, n_leads + 1)
         x = self._builder.build(history.load, history.solar, history.exogenous, [rows], leads)
         return self.predict_features(x, leads)[:, 0, :].T
 
-    def predict_origins(self, load, solar, exogenous, origins, n_leads: int | None = None,
-                        adapt: bool = True) -> np.ndarray:
+    def predict_origins(
+        self, load, solar, exogenous, origins, n_leads: int | None = None, adapt: bool = True
+    ) -> np.ndarray:
         """Vectorised forecasts [O, B, n_leads] at many origins of full [T, ...] arrays.
 
-        With ``adapt`` (and ``adapt_step > 0``) the online residual correction is included exactly as
-        :class:`~ems_forecaster.online.OnlineForecaster` applies it to a run fed from row 0: it is
-        learned from the blends at every origin ``WINDOW .. max(origins)``, in origin order.
+        With ``adapt`` (and ``adapt_step > 0``) the online residual correction is included exactly
+        as :class:`~ems_forecaster.online.OnlineForecaster` applies it to a run fed from row 0: it
+        is learned from the blends at every origin ``WINDOW .. max(origins)``, in origin order.
         """
         n_leads = self.n_leads if n_leads is None else int(n_leads)
         origins = np.asarray(origins, dtype=np.int64)
@@ -325,7 +391,7 @@ class NetLoadForecaster:
                 resolved = i - self.n_leads  # the origin whose last target is origin - 1
                 if resolved >= 0:
                     p = int(every[resolved])
-                    corrector.update(p, net[p:p + self.n_leads].T - blend[resolved])
+                    corrector.update(p, net[p : p + self.n_leads].T - blend[resolved])
                 base = base + corrector.correction(int(origin))
             if recent is not None:
                 base = base + recent.step(int(origin), base, net[int(origin) - 1])
@@ -334,51 +400,33 @@ class NetLoadForecaster:
 
     @property
     def adapts(self) -> bool:
+        """Whether an online correction is on (residual level or recent errors)."""
         return self.adapt_step > 0 or self.ar_lags > 0
 
     def new_correctors(self, n_buildings: int):
         """Fresh (ResidualCorrector | None, RecentResidualTerm | None) for a run."""
-        corrector = (ResidualCorrector(n_buildings, self.n_leads, self.adapt_step, self.adapt_kind)
-                     if self.adapt_step > 0 else None)
-        recent = (RecentResidualTerm(n_buildings, self.n_leads, self.ar_lags, self.ar_forget)
-                  if self.ar_lags > 0 else None)
+        corrector = (
+            ResidualCorrector(n_buildings, self.n_leads, self.adapt_step, self.adapt_kind)
+            if self.adapt_step > 0
+            else None
+        )
+        recent = (
+            RecentResidualTerm(n_buildings, self.n_leads, self.ar_lags, self.ar_forget)
+            if self.ar_lags > 0
+            else None
+        )
         return corrector, recent
 
     def _blend_origins(self, load, solar, exogenous, origins, n_leads: int) -> np.ndarray:
         # One lead at a time keeps the feature array small ([O, B, F] rather than [L, O, B, F]).
-        out = [self.predict_features(self._builder.build(load, solar, exogenous, origins, [lead]), [lead])[0]
-               for lead in range(1, n_leads + 1)]
+        out = [
+            self.predict_features(
+                self._builder.build(load, solar, exogenous, origins, [lead]), [lead]
+            )[0]
+            for lead in range(1, n_leads + 1)
+        ]
         return np.stack(out, axis=-1)
-
-    # -------------------------------------------------------- persistence
-    def save(self, path) -> None:
-        self._require_fitted()
-        state = {
-            "format": _FORMAT,
-            **self.settings(),
-            "exogenous_names": self.exogenous_names,
-            "boosters": [b.model_to_string() for b in self.boosters],
-            "linear": [m.state() for m in self.linear],
-        }
-        path = pathlib.Path(path)
-        partial = path.with_name(f".{path.name}.{os.getpid()}.partial")
-        with open(partial, "wb") as f:
-            pickle.dump(state, f, protocol=pickle.HIGHEST_PROTOCOL)
-        os.replace(partial, path)  # readers (other sweep workers) never see half a model
-
-    @classmethod
-    def load(cls, path) -> "NetLoadForecaster":
-        with open(path, "rb") as f:
-            state = pickle.load(f)
-        if state.get("format") != _FORMAT:
-            raise ValueError(f"path: {path} is not a saved {_FORMAT} model")
-        defaults = cls(state["n_leads"], seed=state["seed"]).settings()  # for files saved before a setting existed
-        model = cls.from_settings({**defaults, **{k: state[k] for k in defaults if k in state}})
-        model._set_builder(state["exogenous_names"])
-        model.boosters = [lgb.Booster(model_str=s) for s in state["boosters"]]
-        model.linear = [LinearModel(**s) for s in state["linear"]]
-        return model
 
     def _require_fitted(self) -> None:
         if not self.boosters:
-            raise RuntimeError("NetLoadForecaster: call fit() or load() first")
+            raise RuntimeError("NetLoadForecaster: call fit() or store.load() first")

@@ -1,4 +1,5 @@
-"""Online point forecasters: the trained model fed hour by hour, and the perfect (oracle) forecast."""
+"""Online point forecasters: the trained model fed hour by hour, and the perfect (oracle) one."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -11,20 +12,20 @@ from .model import NetLoadForecaster, RecentResidualTerm, ResidualCorrector, loa
 class OnlineForecaster:
     """Feeds a :class:`NetLoadForecaster` from a rolling history of observations.
 
-    ``observe(step, ...)`` takes hour ``step``'s observation; ``forecast(origin, n)`` then forecasts
-    hours ``origin .. origin+n-1`` and requires ``origin == last observed step + 1``.
+    ``observe(step, ...)`` takes hour ``step``'s observation; ``forecast(origin, n)`` then
+    forecasts hours ``origin .. origin+n-1`` and requires ``origin == last observed step + 1``.
 
     Cold start: the model reads ``WINDOW`` (168) hours. With fewer stored, the history is padded by
     repeating the observed days backwards (:meth:`History.padded`), so a run that starts at hour 1
     (one observation) already gets forecasts; they approach the vectorised path's as the week fills
     and equal it from ``WINDOW`` observations on.
 
-    Online adaptation (model ``adapt_step > 0``, the default): every hour the blend of the next origin
-    is computed (whether or not a forecast is requested, so the result does not depend on ``v_F``),
-    and once all its targets are observed its residuals update a :class:`ResidualCorrector`, whose
-    per-building, lead and hour-of-day correction is added to every forecast. Only blends of origins
-    with a full week of history are learned from, so a run fed from hour 0 equals the vectorised
-    ``predict_origins(..., adapt=True)`` exactly.
+    Online adaptation (model ``adapt_step > 0``, the default): every hour the blend of the next
+    origin is computed (whether or not a forecast is requested, so the result does not depend on
+    ``v_F``), and once all its targets are observed its residuals update a
+    :class:`ResidualCorrector`, whose per-building, lead and hour-of-day correction is added to
+    every forecast. Only blends of origins with a full week of history are learned from, so a run
+    fed from hour 0 equals the vectorised ``predict_origins(..., adapt=True)`` exactly.
     """
 
     def __init__(self, model: NetLoadForecaster):
@@ -32,18 +33,31 @@ class OnlineForecaster:
         self.history: History | None = None
         self.corrector: ResidualCorrector | None = None
         self.recent: RecentResidualTerm | None = None
-        self._observed = 0  # observations received: the vectorised path's row index of the next origin
-        self._blends: dict[int, np.ndarray] = {}  # origin -> blend [B, n_leads], kept until resolved
-        self._current: tuple[int, np.ndarray] | None = None  # (origin, forecast [B, n_leads]) of the next origin
+        self._observed = (
+            0  # observations received: the vectorised path's row index of the next origin
+        )
+        self._blends: dict[
+            int, np.ndarray
+        ] = {}  # origin -> blend [B, n_leads], kept until resolved
+        self._current: tuple[int, np.ndarray] | None = (
+            None  # (origin, forecast [B, n_leads]) of the next origin
+        )
 
     def observe(self, step: int, load_b, solar_b, exog_row) -> None:
         """A step past a gap (a gateway restarted on wall-clock time) starts the history afresh, a
-        cold start; a repeated or earlier step is refused by the history."""
-        if self.history is not None and self.history.last_step is not None and int(step) > self.history.last_step + 1:
+        cold start; a repeated or earlier step is refused by the history.
+        """
+        if (
+            self.history is not None
+            and self.history.last_step is not None
+            and int(step) > self.history.last_step + 1
+        ):
             self.history, self._observed, self._blends, self._current = None, 0, {}, None
         if self.history is None:
             n_buildings = len(np.atleast_1d(load_b))
-            self.history = History(n_buildings, self.model.exogenous_names, max(WINDOW, self.model.n_leads))
+            self.history = History(
+                n_buildings, self.model.exogenous_names, max(WINDOW, self.model.n_leads)
+            )
             self.corrector, self.recent = self.model.new_correctors(n_buildings)
         self.history.append(step, load_b, solar_b, exog_row)
         self._observed += 1
@@ -52,7 +66,7 @@ class OnlineForecaster:
             return
         origin = int(step) + 1
         rows = self.history.arrays()
-        net = (rows.load - rows.solar)[-self.model.n_leads:]  # hours origin - n_leads .. step
+        net = (rows.load - rows.solar)[-self.model.n_leads :]  # hours origin - n_leads .. step
         # Blends issued at origin - n_leads are now resolved: their last target was hour ``step``.
         resolved = self._blends.pop(origin - self.model.n_leads, None)
         if resolved is not None and self.corrector is not None:
@@ -81,11 +95,14 @@ class OnlineForecaster:
             raise ValueError(f"origin: no observation yet, cannot forecast from hour {origin}")
         if int(origin) != self.history.last_step + 1:
             raise ValueError(
-                f"origin: {origin} does not follow the last observed step {self.history.last_step} "
+                f"origin: {origin} does not follow the last observed step "
+                f"{self.history.last_step} "
                 f"(expected origin {self.history.last_step + 1})"
             )
         if not 1 <= n_leads <= self.model.n_leads:
-            raise ValueError(f"n_leads: {n_leads} outside 1..{self.model.n_leads} (the model's leads)")
+            raise ValueError(
+                f"n_leads: {n_leads} outside 1..{self.model.n_leads} (the model's leads)"
+            )
         if not self.model.adapts:
             return self.model.predict(self.history.padded(WINDOW), n_leads)
         return self._current[1][:, :n_leads]
@@ -105,5 +122,6 @@ class PerfectForecaster:
         """Nothing to learn; present so that callers treat both forecasters alike."""
 
     def forecast(self, origin: int, n_leads: int) -> np.ndarray:
+        """The real net load [B, n_leads] of hours origin .. origin+n_leads-1."""
         hours = np.mod(int(origin) + np.arange(int(n_leads)), self.net_load.shape[0])
         return self.net_load[hours].T.copy()

@@ -1,7 +1,8 @@
-"""Scenario generators: N equiprobable scenarios [N, B, L] around a point forecast [B, L]. Pure core.
+"""Scenario generators: N equiprobable scenarios [N, B, L] around a point forecast [B, L].
 
-Every draw at origin k uses its own generator seeded by (seed, k), so a run's scenarios depend only
-on the seed and the origin, never on how many forecasts came before (graph == in-process, any v_F).
+Pure core. Every draw at origin k uses its own generator seeded by (seed, k), so a run's scenarios
+depend only on the seed and the origin, never on how many forecasts came before (graph ==
+in-process, any v_F).
 
 - ``gaussian_proportional`` (the study's): y_hat + N(0, sigma_h |y_hat_h|), independent across
   leads and buildings, sigma = 1.05 [0.35, 0.38, 0.40, 0.40, ...].
@@ -16,23 +17,28 @@ on the seed and the origin, never on how many forecasts came before (graph == in
 - ``perfect``: every scenario is the point forecast itself (used with the perfect forecaster: the
   real future, the oracle bound).
 """
+
 from __future__ import annotations
 
 import hashlib
 import json
 import pathlib
+import zipfile
 
 import numpy as np
 from tqdm.auto import tqdm
 
+from ems_core.settings import GENERATORS  # the names are the settings'; make_generator maps them
+
 from .features import WINDOW
 from .model import load_level
 
-GENERATORS = ("gaussian_proportional", "residual_trajectories", "perfect")
 STUDY_SIGMA = 1.05 * np.array([0.35, 0.38, 0.40])  # lead 1, 2, then 0.40 for lead >= 3 (x 1.05)
 
 
 class GaussianProportional:
+    """The study's generator: independent Gaussian noise proportional to the point forecast."""
+
     name = "gaussian_proportional"
 
     def __init__(self, n_scenarios: int, seed: int = 0):
@@ -40,9 +46,13 @@ class GaussianProportional:
 
     @staticmethod
     def sigma(n_leads: int) -> np.ndarray:
-        return np.concatenate([STUDY_SIGMA, np.full(max(0, n_leads - 3), STUDY_SIGMA[-1])])[:n_leads]
+        """Relative noise standard deviation of each of ``n_leads`` leads."""
+        return np.concatenate([STUDY_SIGMA, np.full(max(0, n_leads - 3), STUDY_SIGMA[-1])])[
+            :n_leads
+        ]
 
     def draw(self, origin: int, point: np.ndarray, level: np.ndarray | None = None) -> np.ndarray:
+        """N scenarios around ``point`` [B, L], seeded by ``origin``; ``level`` is not used."""
         point = _check_point(point)
         rng = np.random.default_rng([self.seed, int(origin)])
         noise = rng.standard_normal((self.n_scenarios,) + point.shape)
@@ -50,24 +60,30 @@ class GaussianProportional:
 
 
 class PerfectScenarios:
+    """Every scenario is the point forecast itself (with the perfect forecaster: the oracle)."""
+
     name = "perfect"
 
     def __init__(self, n_scenarios: int):
         self.n_scenarios = _check_n(n_scenarios)
 
     def draw(self, origin: int, point: np.ndarray, level: np.ndarray | None = None) -> np.ndarray:
+        """N copies of ``point`` [B, L]."""
         return np.repeat(_check_point(point)[np.newaxis], self.n_scenarios, axis=0)
 
 
 class ResidualLibrary:
-    """Normalised error trajectories residuals[o, k, lead] = (actual - forecast) / level of in-sample
-    building k at origin origins[o] (data row = hour of the year, shared by every phase).
-    ``source`` identifies the model file it was fitted for (:func:`model_digest`)."""
+    """Normalised error trajectories residuals[o, k, lead] = (actual - forecast) / level of
+    in-sample building k at origin origins[o] (data row = hour of the year, shared by every phase).
+    ``source`` identifies the model file it was fitted for (:func:`model_digest`).
+    """
 
     def __init__(self, origins: np.ndarray, residuals: np.ndarray, source: str = ""):
         origins, residuals = np.asarray(origins, np.int64), np.asarray(residuals, float)
         if residuals.ndim != 3 or residuals.shape[0] != origins.shape[0]:
-            raise ValueError(f"residuals: expected [origins, buildings, leads], got {residuals.shape}")
+            raise ValueError(
+                f"residuals: expected [origins, buildings, leads], got {residuals.shape}"
+            )
         if not np.all(np.isfinite(residuals)):
             raise ValueError("residuals: non-finite values")
         self.origins, self.residuals, self.source = origins, residuals, str(source)
@@ -75,39 +91,54 @@ class ResidualLibrary:
 
     @property
     def n_leads(self) -> int:
+        """Leads of each stored trajectory."""
         return self.residuals.shape[2]
 
     def candidates(self, origin: int, n_leads: int) -> np.ndarray:
-        """Library rows whose origin has the hour of day of ``origin`` and whose ``n_leads`` targets
-        do not overlap hours origin .. origin + n_leads - 1."""
+        """Library rows whose origin has the hour of day of ``origin`` and whose ``n_leads``
+        targets do not overlap hours origin .. origin + n_leads - 1.
+        """
         rows = self._by_hour[int(origin) % 24]
         rows = rows[np.abs(self.origins[rows] - int(origin)) >= n_leads]
         if rows.size == 0:
-            raise ValueError(f"origin: the residual library has no trajectory for hour {int(origin) % 24}")
+            raise ValueError(
+                f"origin: the residual library has no trajectory for hour {int(origin) % 24}"
+            )
         return rows
 
     def save(self, path) -> None:
-        np.savez_compressed(path, origins=self.origins, residuals=self.residuals, source=self.source)
+        """Write the library to ``path`` (compressed numpy arrays)."""
+        np.savez_compressed(
+            path, origins=self.origins, residuals=self.residuals, source=self.source
+        )
 
     @classmethod
     def load(cls, path) -> "ResidualLibrary":
-        with np.load(path) as f:
+        """Read a library that :meth:`save` wrote."""
+        with np.load(path, allow_pickle=False) as f:  # numbers and one string: never a pickle
             return cls(f["origins"], f["residuals"], str(f["source"]) if "source" in f else "")
 
 
 class ResidualTrajectories:
+    """Our generator: whole in-sample error trajectories, scaled by each building's level."""
+
     name = "residual_trajectories"
 
     def __init__(self, library: ResidualLibrary, n_scenarios: int, seed: int = 0):
         self.library, self.n_scenarios, self.seed = library, _check_n(n_scenarios), int(seed)
 
     def draw(self, origin: int, point: np.ndarray, level: np.ndarray | None = None) -> np.ndarray:
+        """N scenarios: ``point`` [B, L] plus drawn error trajectories scaled by ``level`` [B]."""
         point = _check_point(point)
         n_buildings, n_leads = point.shape
         if level is None or np.shape(level) != (n_buildings,):
-            raise ValueError(f"level: expected the {n_buildings} buildings' load levels, got {level!r}")
+            raise ValueError(
+                f"level: expected the {n_buildings} buildings' load levels, got {level!r}"
+            )
         if n_leads > self.library.n_leads:
-            raise ValueError(f"n_leads: {n_leads} beyond the library's {self.library.n_leads} leads")
+            raise ValueError(
+                f"n_leads: {n_leads} beyond the library's {self.library.n_leads} leads"
+            )
         rng = np.random.default_rng([self.seed, int(origin)])
         rows = self.library.candidates(origin, n_leads)
         days = rng.choice(rows, self.n_scenarios, replace=self.n_scenarios > rows.size)
@@ -116,7 +147,10 @@ class ResidualTrajectories:
         return point + errors * np.asarray(level, float)[:, None]
 
 
-def make_generator(name: str, n_scenarios: int, seed: int = 0, library: ResidualLibrary | None = None):
+def make_generator(
+    name: str, n_scenarios: int, seed: int = 0, library: ResidualLibrary | None = None
+):
+    """The generator called ``name``; ``residual_trajectories`` needs the ``library``."""
     if name == "gaussian_proportional":
         return GaussianProportional(n_scenarios, seed)
     if name == "perfect":
@@ -128,17 +162,23 @@ def make_generator(name: str, n_scenarios: int, seed: int = 0, library: Residual
     raise ValueError(f"generator: unknown {name!r}; choose one of {', '.join(GENERATORS)}")
 
 
-def fit_residual_library(model, phase: str = "1", progress: bool = True, folds=None) -> ResidualLibrary:
-    """Cross-fit the in-sample error trajectories of ``model``'s recipe, one building out at a time.
+def fit_residual_library(
+    model, phase: str = "1", progress: bool = True, folds=None
+) -> ResidualLibrary:
+    """Cross-fit the in-sample error trajectories of ``model``'s recipe, one building out at a
+    time.
 
     For each in-sample building k a model with ``model``'s settings is trained on the others and
     run (online corrections included, exactly as the online forecaster) on k alone, so each
     trajectory is an out-of-building error, as the forecaster makes on new buildings. ``folds``: a
     folder where those fold models are kept and looked up; one with more leads is cut to
-    ``model``'s (the same model, see :meth:`NetLoadForecaster.truncated`), so the libraries of every
-    lead count of a sweep share one cross-fitting.
+    ``model``'s (the same model, see :func:`ems_forecaster.store.truncated`), so the libraries of
+    every lead count of a sweep share one cross-fitting.
     """
     from ems_sim.dataset import EXOGENOUS_COLUMNS, load_phase
+
+    from . import store
+    from .training import describe
 
     data = load_phase(phase)
     load, solar, exog = data.non_shiftable_load_kwh, data.solar_generation_kwh, data.exogenous
@@ -148,58 +188,66 @@ def fit_residual_library(model, phase: str = "1", progress: bool = True, folds=N
     origins = np.arange(WINDOW, n_rows - leads + 1)
     out = np.empty((origins.size, n_buildings, leads))
     level = load_level(load, origins)  # [O, B]
-    for k in tqdm(range(n_buildings), desc="residual library (building out)", disable=not progress):
-        stored = pathlib.Path(folds) / f"without_{data.building_ids[k]}.pkl" if folds else None
-        fold = _stored_fold(model, stored)
+    for k in tqdm(
+        range(n_buildings), desc="residual library (building out)", disable=not progress
+    ):
+        others = [b for b in range(n_buildings) if b != k]
+        training = describe(data.select([data.building_ids[b] for b in others]))
+        name = f"without_{data.building_ids[k]}{store.SUFFIX}"
+        stored = pathlib.Path(folds) / name if folds else None
+        fold = store.find(stored, leads, store.recipe(model), training) if stored else None
         if fold is None:
-            others = [b for b in range(n_buildings) if b != k]
-            fold = model.unfitted_copy().fit(load[:, others], solar[:, others], exog, EXOGENOUS_COLUMNS,
-                                             progress=False)
+            fold = model.unfitted_copy().fit(
+                load[:, others],
+                solar[:, others],
+                exog,
+                EXOGENOUS_COLUMNS,
+                progress=False,
+                training=training,
+            )
             if stored is not None:
                 stored.parent.mkdir(parents=True, exist_ok=True)
-                fold.save(stored)
+                store.save(fold, stored)
         forecast = fold.predict_origins(load[:, [k]], solar[:, [k]], exog, origins, leads)[:, 0]
         actual = net[origins[:, None] + np.arange(leads), k]
         out[:, k] = (actual - forecast) / level[:, k, None]
     return ResidualLibrary(origins, out)
 
 
-def _stored_fold(model, path):
-    """The fold model at ``path`` cut to ``model``'s leads, if it has them and ``model``'s settings."""
-    from .model import NetLoadForecaster
-
-    if path is None or not path.exists():
-        return None
-    fold = NetLoadForecaster.load(path)
-    if fold.n_leads < model.n_leads or fold.recipe() != model.recipe():
-        return None
-    return fold.truncated(model.n_leads)
-
-
 def folds_path(model, model_path, phase: str = "1") -> pathlib.Path:
     """Where the cross-fitting folds of ``model``'s recipe are kept beside its file: one folder per
-    phase and settings (the lead count aside), shared by every lead count."""
-    digest = hashlib.sha256(json.dumps(model.recipe(), sort_keys=True).encode()).hexdigest()[:12]
+    phase and settings (the lead count aside), shared by every lead count.
+    """
+    from . import store
+
+    recipe = json.dumps(store.recipe(model), sort_keys=True).encode()
+    digest = hashlib.sha256(recipe).hexdigest()[:12]
     return pathlib.Path(model_path).parent / "residual_folds" / f"phase{phase}_{digest}"
 
 
 def residual_library_path(model_path) -> pathlib.Path:
+    """Where the residual library of the model file ``model_path`` is kept: beside it."""
     path = pathlib.Path(model_path)
     return path.with_name(path.stem + ".residuals.npz")
 
 
 def model_digest(model_path) -> str:
+    """Short digest of a model file's bytes: the ``source`` a library records."""
     return hashlib.sha256(pathlib.Path(model_path).read_bytes()).hexdigest()[:16]
 
 
 def load_or_fit_library(model, model_path, progress: bool = True) -> ResidualLibrary:
-    """The library beside the model file, fitted and saved first if missing or fitted for
-    another model file (a retrained model gets a new library)."""
+    """The library beside the model file, fitted and saved first if missing, unreadable or fitted
+    for another model file (a retrained model gets a new library).
+    """
     path = residual_library_path(model_path)
     digest = model_digest(model_path)
     if path.exists():
-        library = ResidualLibrary.load(path)
-        if library.source == digest and library.n_leads >= model.n_leads:
+        try:
+            library = ResidualLibrary.load(path)
+        except (ValueError, KeyError, OSError, zipfile.BadZipFile):  # damaged or foreign: refit
+            library = None
+        if library is not None and library.source == digest and library.n_leads >= model.n_leads:
             return library
     library = fit_residual_library(model, progress=progress, folds=folds_path(model, model_path))
     library.source = digest

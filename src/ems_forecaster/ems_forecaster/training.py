@@ -1,27 +1,56 @@
-"""Train the forecaster on a CityLearn phase and score it out of sample (vectorised, all origins)."""
+"""Train the forecaster on a CityLearn phase, score it out of sample (vectorised, all origins)."""
+
 from __future__ import annotations
 
 import numpy as np
+
 from ems_sim.dataset import EXOGENOUS_COLUMNS, load_phase
 
 from .features import WINDOW
 from .model import NetLoadForecaster
 
 
-def train_from_phase(phase: str = "1", buildings=None, n_leads: int = 24, seed: int = 0, path=None,
-                     progress: bool = True, **model_options) -> NetLoadForecaster:
-    """Fit a global model on the buildings of ``phase`` (in-sample: 1); save it to ``path`` if given."""
+def train_from_phase(
+    phase: str = "1",
+    buildings=None,
+    n_leads: int = 24,
+    seed: int = 0,
+    path=None,
+    progress: bool = True,
+    **model_options,
+) -> NetLoadForecaster:
+    """Fit a global model on the buildings of ``phase`` (in-sample: 1); save it to ``path`` if
+    given.
+    """
     data = load_phase(phase, buildings)
     model = NetLoadForecaster(n_leads, seed=seed, **model_options)
-    model.fit(data.non_shiftable_load_kwh, data.solar_generation_kwh, data.exogenous, EXOGENOUS_COLUMNS,
-              progress=progress)
+    model.fit(
+        data.non_shiftable_load_kwh,
+        data.solar_generation_kwh,
+        data.exogenous,
+        EXOGENOUS_COLUMNS,
+        progress=progress,
+        training=describe(data),
+    )
     if path is not None:
-        model.save(path)
+        from . import store
+
+        store.save(model, path)
     return model
 
 
-def evaluate(model: NetLoadForecaster, phase: str = "3", buildings=None, n_leads: int | None = None) -> dict:
-    """Out-of-sample MAE (kWh), overall and by lead, over buildings and origins WINDOW .. T-n_leads.
+def describe(data) -> dict:
+    """What a model was fitted on, as its file records it (a cached model is current for it
+    only).
+    """
+    return {"phase": data.phase, "buildings": list(data.building_ids), "hours": int(data.n_hours)}
+
+
+def evaluate(
+    model: NetLoadForecaster, phase: str = "3", buildings=None, n_leads: int | None = None
+) -> dict:
+    """Out-of-sample MAE (kWh), overall and by lead, over buildings and origins
+    WINDOW .. T-n_leads.
 
     Every lead is scored on the same origins, so the by-lead values are comparable.
     """
@@ -29,8 +58,9 @@ def evaluate(model: NetLoadForecaster, phase: str = "3", buildings=None, n_leads
     data = load_phase(phase, buildings)
     net = data.uncontrollable_net_load_kwh
     origins = np.arange(WINDOW, net.shape[0] - n_leads + 1)
-    forecast = model.predict_origins(data.non_shiftable_load_kwh, data.solar_generation_kwh, data.exogenous,
-                                     origins, n_leads)  # [O, B, L]
+    forecast = model.predict_origins(
+        data.non_shiftable_load_kwh, data.solar_generation_kwh, data.exogenous, origins, n_leads
+    )  # [O, B, L]
     actual = net[origins[:, None] + np.arange(n_leads)].transpose(0, 2, 1)
     error = np.abs(forecast - actual)
     return {

@@ -1,1 +1,1 @@
-"""The building gateway: the community node of a real site (Modbus TCP devices, wall-clock time)."""
+"""The building gateway: a real site's community node (Modbus TCP devices, wall-clock time)."""

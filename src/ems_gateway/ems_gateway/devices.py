@@ -7,9 +7,11 @@ answer), ``exception`` (the device answered with a Modbus exception, e.g. a refu
 is closed and the next attempt waits an exponentially growing backoff, so a dead device costs
 one timeout per backoff period, not one per control tick.
 """
+
 from __future__ import annotations
 
 import dataclasses
+import enum
 import time
 
 from pymodbus.client import ModbusTcpClient
@@ -18,10 +20,19 @@ from pymodbus.exceptions import ConnectionException, ModbusException, ModbusIOEx
 from .registers import RegisterMap, RegisterValueError
 
 
+class Fault(str, enum.Enum):
+    """Why a request failed; the values are what the status events show."""
+
+    OFFLINE = "offline"
+    TIMEOUT = "timeout"
+    EXCEPTION = "exception"
+    GARBAGE = "garbage"
+
+
 class DeviceError(RuntimeError):
     """``waiting``: no request was made, the device is inside its reconnect backoff."""
 
-    def __init__(self, kind: str, message: str, waiting: bool = False):
+    def __init__(self, kind: Fault, message: str, waiting: bool = False):
         super().__init__(message)
         self.kind = kind
         self.waiting = waiting
@@ -29,14 +40,26 @@ class DeviceError(RuntimeError):
 
 @dataclasses.dataclass(frozen=True)
 class Endpoint:
+    """Where a Modbus TCP device answers: host, port and unit id."""
+
     host: str
     port: int
     unit_id: int
 
 
 class ModbusDevice:
-    def __init__(self, name: str, endpoint: Endpoint, regmap: RegisterMap, timeout_s: float = 0.5,
-                 backoff_min_s: float = 0.5, backoff_max_s: float = 30.0, clock=time.monotonic):
+    """One Modbus TCP device, read and written through its register map, reconnecting."""
+
+    def __init__(
+        self,
+        name: str,
+        endpoint: Endpoint,
+        regmap: RegisterMap,
+        timeout_s: float = 0.5,
+        backoff_min_s: float = 0.5,
+        backoff_max_s: float = 30.0,
+        clock=time.monotonic,
+    ):
         self.name = name
         self.endpoint = endpoint
         self.map = regmap
@@ -53,15 +76,26 @@ class ModbusDevice:
     def _connected_client(self) -> ModbusTcpClient:
         now = self.clock()
         if now < self.retry_at:
-            raise DeviceError("offline", f"{self.name}: offline, next reconnect attempt in {self.retry_at - now:.1f} s",
-                              waiting=True)
+            raise DeviceError(
+                Fault.OFFLINE,
+                f"{self.name}: offline, next reconnect attempt in {self.retry_at - now:.1f} s",
+                waiting=True,
+            )
         if self._client is None:
-            self._client = ModbusTcpClient(self.endpoint.host, port=self.endpoint.port, timeout=self.timeout_s,
-                                           retries=0, reconnect_delay=0)
+            self._client = ModbusTcpClient(
+                self.endpoint.host,
+                port=self.endpoint.port,
+                timeout=self.timeout_s,
+                retries=0,
+                reconnect_delay=0,
+            )
         if not self._client.connected and not self._client.connect():
             self._fail()
-            raise DeviceError("offline", f"{self.name}: cannot connect to {self.endpoint.host}:{self.endpoint.port} "
-                                         f"(retry in {self.backoff_s:.1f} s)")
+            raise DeviceError(
+                Fault.OFFLINE,
+                f"{self.name}: cannot connect to {self.endpoint.host}:"
+                f"{self.endpoint.port} (retry in {self.backoff_s:.1f} s)",
+            )
         return self._client
 
     def _fail(self) -> None:
@@ -78,24 +112,36 @@ class ModbusDevice:
         try:
             response = call(client)
         except (ConnectionException, ModbusIOException, ModbusException, OSError) as exc:
-            self._fail()  # connected but no answer (ModbusIOException) is a timeout; the rest a lost connection
-            kind = "timeout" if isinstance(exc, ModbusIOException) else "offline"
-            raise DeviceError(kind, f"{self.name}: {what}: {kind} ({exc}); retry in {self.backoff_s:.1f} s") from exc
+            # connected but no answer (ModbusIOException) is a timeout; the rest a lost connection
+            self._fail()
+            kind = Fault.TIMEOUT if isinstance(exc, ModbusIOException) else Fault.OFFLINE
+            raise DeviceError(
+                kind, f"{self.name}: {what}: {kind.value} ({exc}); retry in {self.backoff_s:.1f} s"
+            ) from exc
         self.online = True
         self.backoff_s = 0.0
         if response.isError():
             code = getattr(response, "exception_code", "?")
-            raise DeviceError("exception", f"{self.name}: {what}: device answered Modbus exception {code}")
+            raise DeviceError(
+                Fault.EXCEPTION, f"{self.name}: {what}: device answered Modbus exception {code}"
+            )
         return response
 
     def read_words(self) -> dict[int, int]:
         """All registers of the map, ``{address: word}``, one request per contiguous block."""
         words = {}
         for start, count in self.map.blocks():
-            response = self._request(f"read {start}+{count}", lambda c, s=start, n=count: c.read_holding_registers(
-                s, count=n, device_id=self.endpoint.unit_id))
+            response = self._request(
+                f"read {start}+{count}",
+                lambda c, s=start, n=count: c.read_holding_registers(
+                    s, count=n, device_id=self.endpoint.unit_id
+                ),
+            )
             if len(response.registers) != count:
-                raise DeviceError("garbage", f"{self.name}: read {start}+{count}: got {len(response.registers)} registers")
+                raise DeviceError(
+                    Fault.GARBAGE,
+                    f"{self.name}: read {start}+{count}: got {len(response.registers)} registers",
+                )
             words.update(zip(range(start, start + count), response.registers))
         return words
 
@@ -105,23 +151,28 @@ class ModbusDevice:
         try:
             values = self.map.decode(words)
         except RegisterValueError as exc:
-            raise DeviceError("garbage", f"{self.name}: rejected register {exc}") from exc
+            raise DeviceError(Fault.GARBAGE, f"{self.name}: rejected register {exc}") from exc
         self.last_words = words  # scale factors for writes come only from a reading that decoded
         return values
 
     def write_role(self, role: str, value: float) -> None:
-        """Write ``value`` (gateway units) to the register with ``role``, scaled by the last good reading's scale factor."""
+        """Write ``value`` (gateway units) to the register with ``role``, scaled by the last good
+        reading's scale factor.
+        """
         reg = self.map.by_role(role)
         if not self.last_words:
-            raise DeviceError("offline", f"{self.name}: {reg.name}: no scale factor read yet")
+            raise DeviceError(Fault.OFFLINE, f"{self.name}: {reg.name}: no scale factor read yet")
         try:
             words = self.map.encode(reg, value, self.map.scale_factor(self.last_words, reg))
         except (RegisterValueError, ValueError) as exc:
-            raise DeviceError("garbage", f"{self.name}: not written: {exc}") from exc
-        self._request(f"write {reg.name}", lambda c: c.write_registers(reg.address, words,
-                                                                        device_id=self.endpoint.unit_id))
+            raise DeviceError(Fault.GARBAGE, f"{self.name}: not written: {exc}") from exc
+        self._request(
+            f"write {reg.name}",
+            lambda c: c.write_registers(reg.address, words, device_id=self.endpoint.unit_id),
+        )
 
     def close(self) -> None:
+        """Close the connection, if one is open."""
         if self._client is not None:
             self._client.close()
             self._client = None

@@ -1,4 +1,4 @@
-"""Register maps in YAML, in the style of SunSpec models, and their decoding. Pure core (no ROS, no I/O).
+"""Register maps in YAML, in SunSpec style, and their decoding. Pure core (no ROS, no I/O).
 
 A map names each register with its address (holding registers, 0-based as on the wire), its type
 (``int16``, ``uint16``, ``int32``, ``uint32``, ``acc32`` — an energy counter — and ``sunssf``, a
@@ -10,6 +10,7 @@ kW, kWh and %.
 Garbage is rejected, never passed on: SunSpec "not implemented" values (0x8000, 0xFFFF,
 0x80000000, 0xFFFFFFFF), scale factors outside -10..10, and values outside the declared range.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -19,21 +20,40 @@ import pathlib
 import yaml
 
 TYPES = {"int16": 1, "uint16": 1, "int32": 2, "uint32": 2, "acc32": 2, "sunssf": 1}
-NOT_IMPLEMENTED = {"int16": 0x8000, "sunssf": 0x8000, "uint16": 0xFFFF, "int32": 0x80000000,
-                   "uint32": 0xFFFFFFFF, "acc32": 0xFFFFFFFF}
+NOT_IMPLEMENTED = {
+    "int16": 0x8000,
+    "sunssf": 0x8000,
+    "uint16": 0xFFFF,
+    "int32": 0x80000000,
+    "uint32": 0xFFFFFFFF,
+    "acc32": 0xFFFFFFFF,
+}
 # units -> (dimension, factor to the gateway's unit of that dimension)
-UNITS = {"W": ("power", 1e-3), "kW": ("power", 1.0), "Wh": ("energy", 1e-3), "kWh": ("energy", 1.0),
-         "%": ("percent", 1.0)}
+UNITS = {
+    "W": ("power", 1e-3),
+    "kW": ("power", 1.0),
+    "Wh": ("energy", 1e-3),
+    "kWh": ("energy", 1.0),
+    "%": ("percent", 1.0),
+}
 ROLES = {  # model -> role -> (dimension, required)
     "battery": {
-        "soc": ("percent", True), "capacity": ("energy", True), "state_of_health": ("percent", False),
-        "max_charge_power": ("power", True), "max_discharge_power": ("power", True),
-        "charge_energy": ("energy", True), "discharge_energy": ("energy", True),
-        "power": ("power", False), "setpoint": ("power", True),
+        "soc": ("percent", True),
+        "capacity": ("energy", True),
+        "state_of_health": ("percent", False),
+        "max_charge_power": ("power", True),
+        "max_discharge_power": ("power", True),
+        "charge_energy": ("energy", True),
+        "discharge_energy": ("energy", True),
+        "power": ("power", False),
+        "setpoint": ("power", True),
     },
     "meter": {
-        "import_energy": ("energy", True), "export_energy": ("energy", True), "pv_energy": ("energy", True),
-        "power": ("power", False), "pv_power": ("power", False),
+        "import_energy": ("energy", True),
+        "export_energy": ("energy", True),
+        "pv_energy": ("energy", True),
+        "power": ("power", False),
+        "pv_power": ("power", False),
     },
 }
 MAX_BLOCK = 125  # registers per Modbus read request
@@ -49,6 +69,8 @@ class RegisterValueError(ValueError):
 
 @dataclasses.dataclass(frozen=True)
 class Register:
+    """One register of a map: where it is, how to decode it and what it is read as."""
+
     name: str
     address: int
     type: str
@@ -62,20 +84,25 @@ class Register:
 
     @property
     def size(self) -> int:
+        """Registers (16-bit words) the value takes."""
         return TYPES[self.type]
 
     @property
     def signed(self) -> bool:
+        """Whether the raw value is two's complement."""
         return self.type in ("int16", "int32", "sunssf")
 
 
 @dataclasses.dataclass(frozen=True)
 class RegisterMap:
+    """A device's register map: its model, its registers by name and a description."""
+
     model: str
     registers: dict[str, Register]
     description: str = ""
 
     def by_role(self, role: str) -> Register:
+        """The register read as ``role``; KeyError if there is none."""
         for reg in self.registers.values():
             if reg.role == role:
                 return reg
@@ -101,7 +128,9 @@ class RegisterMap:
         return value
 
     def decode(self, registers: dict[int, int]) -> dict[str, float]:
-        """Every role's value in gateway units; raises RegisterValueError naming the first bad register."""
+        """Every role's value in gateway units; raises RegisterValueError naming the first bad
+        register.
+        """
         out = {}
         for reg in self.registers.values():
             if reg.role is None:
@@ -110,45 +139,67 @@ class RegisterMap:
         return out
 
     def scale_factor(self, registers: dict[int, int], reg: Register) -> int:
+        """The power of ten ``reg`` is scaled by, from its sunssf register (0 if it has none)."""
         if reg.scale is None:
             return 0
         sf_reg = self.registers[reg.scale]
         raw = self.raw(registers, sf_reg)
         if raw == NOT_IMPLEMENTED["sunssf"]:
-            raise RegisterValueError(f"{sf_reg.name} (scale factor of {reg.name}): not implemented (0x8000)")
+            raise RegisterValueError(
+                f"{sf_reg.name} (scale factor of {reg.name}): not implemented (0x8000)"
+            )
         sf = _signed(raw, 16)
         if not -10 <= sf <= 10:
-            raise RegisterValueError(f"{sf_reg.name} (scale factor of {reg.name}): {sf} outside -10..10")
+            raise RegisterValueError(
+                f"{sf_reg.name} (scale factor of {reg.name}): {sf} outside -10..10"
+            )
         return sf
 
     def value(self, registers: dict[int, int], reg: Register) -> float:
+        """The value of ``reg`` in gateway units; RegisterValueError if it is garbage."""
         raw = self.raw(registers, reg)
         if raw == NOT_IMPLEMENTED[reg.type]:
             raise RegisterValueError(f"{reg.name}: not implemented value 0x{raw:X}")
         number = _signed(raw, 16 * reg.size) if reg.signed else raw
         scaled = number * 10.0 ** self.scale_factor(registers, reg)
         if not _in_range(reg, scaled):
-            raise RegisterValueError(f"{reg.name}: {scaled:g} {reg.units or ''} outside [{reg.minimum}, {reg.maximum}]")
+            raise RegisterValueError(
+                f"{reg.name}: {scaled:g} {reg.units or ''} outside [{reg.minimum}, {reg.maximum}]"
+            )
         return reg.sign * scaled * UNITS[reg.units][1] if reg.units else scaled
 
     def encode(self, reg: Register, value: float, sf: int) -> list[int]:
-        """Words for ``value`` (gateway units) in ``reg`` with scale factor ``sf``; ValueError if it does not fit."""
+        """Words for ``value`` (gateway units) in ``reg`` with scale factor ``sf``; ValueError if
+        it does not fit.
+        """
         if not math.isfinite(value):
             raise ValueError(f"{reg.name}: cannot encode {value}")
         in_units = reg.sign * value / (UNITS[reg.units][1] if reg.units else 1.0)
         if not _in_range(reg, in_units):
-            raise ValueError(f"{reg.name}: {in_units:g} {reg.units} outside [{reg.minimum}, {reg.maximum}]")
-        number = int(round(in_units / 10.0 ** sf))
+            raise ValueError(
+                f"{reg.name}: {in_units:g} {reg.units} outside [{reg.minimum}, {reg.maximum}]"
+            )
+        number = int(round(in_units / 10.0**sf))
         bits = 16 * reg.size
-        lo, hi = (-(1 << (bits - 1)) + 1, (1 << (bits - 1)) - 1) if reg.signed else (0, (1 << bits) - 2)
+        lo, hi = (
+            (-(1 << (bits - 1)) + 1, (1 << (bits - 1)) - 1) if reg.signed else (0, (1 << bits) - 2)
+        )
         if not lo <= number <= hi:
-            raise ValueError(f"{reg.name}: {in_units:g} {reg.units} does not fit {reg.type} with scale factor {sf}")
+            raise ValueError(
+                f"{reg.name}: {in_units:g} {reg.units} does not fit {reg.type} "
+                f"with scale factor {sf}"
+            )
         number &= (1 << bits) - 1
         return [(number >> (16 * (reg.size - 1 - i))) & 0xFFFF for i in range(reg.size)]
 
 
 def _in_range(reg: Register, value: float) -> bool:
-    return not (reg.minimum is not None and value < reg.minimum or reg.maximum is not None and value > reg.maximum)
+    return not (
+        reg.minimum is not None
+        and value < reg.minimum
+        or reg.maximum is not None
+        and value > reg.maximum
+    )
 
 
 def _signed(raw: int, bits: int) -> int:
@@ -156,6 +207,7 @@ def _signed(raw: int, bits: int) -> int:
 
 
 def load_register_map(path: str | pathlib.Path) -> RegisterMap:
+    """Read and check a register map file; RegisterMapError names the file and field."""
     path = pathlib.Path(path)
     try:
         doc = yaml.safe_load(path.read_text())
@@ -165,6 +217,8 @@ def load_register_map(path: str | pathlib.Path) -> RegisterMap:
 
 
 def parse_register_map(doc, where: str = "register map") -> RegisterMap:
+    """Check a parsed register map document; RegisterMapError names ``where`` and field."""
+
     def fail(field: str, why: str):
         raise RegisterMapError(f"{where}: {field}: {why}")
 
@@ -176,7 +230,18 @@ def parse_register_map(doc, where: str = "register map") -> RegisterMap:
     entries = doc.get("registers")
     if not isinstance(entries, dict) or not entries:
         fail("registers", "expected a non-empty mapping of register name -> fields")
-    known = {"address", "type", "scale", "units", "role", "min", "max", "sign", "access", "description"}
+    known = {
+        "address",
+        "type",
+        "scale",
+        "units",
+        "role",
+        "min",
+        "max",
+        "sign",
+        "access",
+        "description",
+    }
     registers = {}
     for name, e in entries.items():
         field = f"registers.{name}"
@@ -184,7 +249,9 @@ def parse_register_map(doc, where: str = "register map") -> RegisterMap:
             fail(field, "expected a mapping")
         extra = set(e) - known
         if extra:
-            fail(f"{field}.{sorted(extra)[0]}", f"unknown field (known: {', '.join(sorted(known))})")
+            fail(
+                f"{field}.{sorted(extra)[0]}", f"unknown field (known: {', '.join(sorted(known))})"
+            )
         if not isinstance(e.get("address"), int) or not 0 <= e["address"] <= 0xFFFF:
             fail(f"{field}.address", f"expected an integer 0..65535, got {e.get('address')!r}")
         if e.get("type") not in TYPES:
@@ -199,18 +266,33 @@ def parse_register_map(doc, where: str = "register map") -> RegisterMap:
         for bound in ("min", "max"):
             if bound in e and not isinstance(e[bound], (int, float)):
                 fail(f"{field}.{bound}", f"expected a number, got {e[bound]!r}")
-        registers[name] = Register(name, e["address"], e["type"], e.get("scale"), units, e.get("role"),
-                                   e.get("min"), e.get("max"), e.get("sign", 1), e.get("access", "r") == "rw")
+        registers[name] = Register(
+            name,
+            e["address"],
+            e["type"],
+            e.get("scale"),
+            units,
+            e.get("role"),
+            e.get("min"),
+            e.get("max"),
+            e.get("sign", 1),
+            e.get("access", "r") == "rw",
+        )
     roles = ROLES[model]
     seen = {}
     for reg in registers.values():
         field = f"registers.{reg.name}"
-        if reg.scale is not None and (reg.scale not in registers or registers[reg.scale].type != "sunssf"):
+        if reg.scale is not None and (
+            reg.scale not in registers or registers[reg.scale].type != "sunssf"
+        ):
             fail(f"{field}.scale", f"{reg.scale!r} is not a sunssf register of this map")
         if reg.role is None:
             continue
         if reg.role not in roles:
-            fail(f"{field}.role", f"unknown role {reg.role!r} for a {model} (known: {', '.join(roles)})")
+            fail(
+                f"{field}.role",
+                f"unknown role {reg.role!r} for a {model} (known: {', '.join(roles)})",
+            )
         if reg.role in seen:
             fail(f"{field}.role", f"{reg.role!r} already given to {seen[reg.role]}")
         seen[reg.role] = reg.name

@@ -9,11 +9,13 @@ the battery's energy as grid import/export. Registers are laid out by the same Y
 the gateway reads; scale factors are fixed by units (% -> -1, W/Wh -> 0, kW/kWh -> -3).
 
 State (SOC, capacity, counters) is saved to ``--state-file`` after every step and write, so a
-killed and restarted device keeps its counters, as a real one does; it restarts in standby. A control unit (``--control-unit``,
-holding registers 0..1) injects faults: register 0 is a bitmask of garbage values (1: battery
-SoC reads 250 %, 2: meter energy scale factor reads "not implemented"), register 1 set to 1
-makes the battery refuse setpoint writes with a Modbus exception (device failure).
+killed and restarted device keeps its counters, as a real one does; it restarts in standby. A
+control unit (``--control-unit``, holding registers 0..1) injects faults: register 0 is a bitmask
+of garbage values (1: battery SoC reads 250 %, 2: meter energy scale factor reads
+"not implemented"), register 1 set to 1 makes the battery refuse setpoint writes with a Modbus
+exception (device failure).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -43,6 +45,8 @@ GARBAGE_SOC, GARBAGE_METER_SF = 1, 2
 
 @dataclasses.dataclass
 class Counters:
+    """The device's energy counters (kWh) since it was first started."""
+
     import_kwh: float = 0.0
     export_kwh: float = 0.0
     pv_kwh: float = 0.0
@@ -53,14 +57,34 @@ class Counters:
 class SiteSimulator:
     """The physics: one building's load and PV (CityLearn data) and its battery. Pure core."""
 
-    def __init__(self, load_kwh, solar_kwh, spec, epoch_s: float, epoch_step: int, period_s: float,
-                 substeps: int, soc0_kwh: float = 0.0):
+    def __init__(
+        self,
+        load_kwh,
+        solar_kwh,
+        spec,
+        epoch_s: float,
+        epoch_step: int,
+        period_s: float,
+        substeps: int,
+        soc0_kwh: float = 0.0,
+    ):
         self.load, self.solar = load_kwh, solar_kwh
         self.spec = spec
-        self.epoch_s, self.epoch_step, self.period_s, self.substeps = epoch_s, epoch_step, period_s, substeps
+        self.epoch_s, self.epoch_step, self.period_s, self.substeps = (
+            epoch_s,
+            epoch_step,
+            period_s,
+            substeps,
+        )
         self.fraction = 1.0 / substeps
-        self.battery = Battery(spec.capacity_kwh, spec.nominal_power_kw * self.fraction, spec.efficiency,
-                               spec.capacity_loss_coefficient, spec.loss_coefficient, soc0_kwh)
+        self.battery = Battery(
+            spec.capacity_kwh,
+            spec.nominal_power_kw * self.fraction,
+            spec.efficiency,
+            spec.capacity_loss_coefficient,
+            spec.loss_coefficient,
+            soc0_kwh,
+        )
         self.counters = Counters()
         self.setpoint_kw = 0.0
         self.power_kw = 0.0  # building side, the last step's mean
@@ -91,27 +115,47 @@ class SiteSimulator:
         return ran
 
     def battery_values(self) -> dict[str, float]:
+        """What the battery inverter's registers show, by role (gateway units)."""
         b = self.battery
-        return {"capacity": self.spec.capacity_kwh, "max_charge_power": self.spec.nominal_power_kw,
-                "max_discharge_power": self.spec.nominal_power_kw, "soc": 100.0 * b.soc_kwh / b.capacity_kwh,
-                "state_of_health": 100.0 * b.capacity_kwh / self.spec.capacity_kwh, "power": self.power_kw,
-                "charge_energy": self.counters.charge_kwh, "discharge_energy": self.counters.discharge_kwh,
-                "setpoint": self.setpoint_kw}
+        return {
+            "capacity": self.spec.capacity_kwh,
+            "max_charge_power": self.spec.nominal_power_kw,
+            "max_discharge_power": self.spec.nominal_power_kw,
+            "soc": 100.0 * b.soc_kwh / b.capacity_kwh,
+            "state_of_health": 100.0 * b.capacity_kwh / self.spec.capacity_kwh,
+            "power": self.power_kw,
+            "charge_energy": self.counters.charge_kwh,
+            "discharge_energy": self.counters.discharge_kwh,
+            "setpoint": self.setpoint_kw,
+        }
 
     def meter_values(self) -> dict[str, float]:
+        """What the meter's registers show, by role (gateway units)."""
         c = self.counters
-        return {"import_energy": c.import_kwh, "export_energy": c.export_kwh, "pv_energy": c.pv_kwh,
-                "power": self.grid_kw, "pv_power": self.pv_kw}
+        return {
+            "import_energy": c.import_kwh,
+            "export_energy": c.export_kwh,
+            "pv_energy": c.pv_kwh,
+            "power": self.grid_kw,
+            "pv_power": self.pv_kw,
+        }
 
     def state(self) -> dict:
+        """Everything :meth:`restore` needs to resume (saved after every step and write)."""
         b = self.battery
-        return {"done": self.done, "setpoint_kw": self.setpoint_kw, "soc_kwh": b.soc_kwh,
-                "capacity_kwh": b.capacity_kwh, "previous_capacity_kwh": b._previous_capacity_kwh,
-                "counters": dataclasses.asdict(self.counters)}
+        return {
+            "done": self.done,
+            "setpoint_kw": self.setpoint_kw,
+            "soc_kwh": b.soc_kwh,
+            "capacity_kwh": b.capacity_kwh,
+            "previous_capacity_kwh": b._previous_capacity_kwh,
+            "counters": dataclasses.asdict(self.counters),
+        }
 
     def restore(self, state: dict) -> None:
-        """Resume from a saved state; the inverter restarts in standby (setpoint 0) and stays so while
-        the downtime is caught up, the meter counting the building meanwhile."""
+        """Resume from a saved state; the inverter restarts in standby (setpoint 0) and stays so
+        while the downtime is caught up, the meter counting the building meanwhile.
+        """
         self.done, self.setpoint_kw = state["done"], 0.0
         self.battery.soc_kwh, self.battery.capacity_kwh = state["soc_kwh"], state["capacity_kwh"]
         self.battery._previous_capacity_kwh = state["previous_capacity_kwh"]
@@ -131,11 +175,18 @@ class RegisterImage:
             if reg.scale is not None:
                 self.sf[reg.scale] = SIM_SCALE[reg.units]
 
-    def fill(self, registers: list[int], values: dict[str, float], garbage: set[str] = frozenset()) -> None:
+    def fill(
+        self, registers: list[int], values: dict[str, float], garbage: set[str] = frozenset()
+    ) -> None:
+        """Write ``values`` (by role) into ``registers``; the ``garbage`` registers get garbage."""
         for reg in self.map.registers.values():
             i = reg.address - self.start
             if reg.type == "sunssf":
-                words = [NOT_IMPLEMENTED["sunssf"] if reg.name in garbage else self.sf[reg.name] & 0xFFFF]
+                words = [
+                    NOT_IMPLEMENTED["sunssf"]
+                    if reg.name in garbage
+                    else self.sf[reg.name] & 0xFFFF
+                ]
             elif reg.role in values:
                 value = values[reg.role]
                 if reg.name in garbage:
@@ -143,9 +194,10 @@ class RegisterImage:
                 words = self.map.encode(_unchecked(reg), value, self.sf.get(reg.scale, 0))
             else:
                 continue
-            registers[i:i + reg.size] = words
+            registers[i : i + reg.size] = words
 
     def setpoint_from(self, address: int, words: list[int]) -> float | None:
+        """The setpoint a write of ``words`` at ``address`` sets, or None if not the setpoint."""
         reg = self.map.by_role("setpoint")
         if address != reg.address or len(words) != reg.size:
             return None
@@ -159,9 +211,11 @@ def _unchecked(reg):
 
 
 class SimulatedSite:
-    """The Modbus side: three device ids (meter, battery, fault control) sharing one SiteSimulator."""
+    """The Modbus side: three device ids (meter, battery, fault control), one SiteSimulator."""
 
-    def __init__(self, sim: SiteSimulator, meter_map: RegisterMap, battery_map: RegisterMap, state_file: str):
+    def __init__(
+        self, sim: SiteSimulator, meter_map: RegisterMap, battery_map: RegisterMap, state_file: str
+    ):
         self.sim = sim
         self.meter = RegisterImage(meter_map)
         self.battery = RegisterImage(battery_map)
@@ -180,12 +234,18 @@ class SimulatedSite:
             os.replace(tmp, self.state_file)
 
     async def meter_action(self, fc, start, address, count, registers, values):
+        """Modbus callback of the meter: catch up the physics and fill the registers; read-only."""
         self._tick()
-        garbage = {self.meter.map.by_role("import_energy").scale} if self.garbage & GARBAGE_METER_SF else set()
+        garbage = (
+            {self.meter.map.by_role("import_energy").scale}
+            if self.garbage & GARBAGE_METER_SF
+            else set()
+        )
         self.meter.fill(registers, self.sim.meter_values(), garbage)
         return ExcCodes.ILLEGAL_ADDRESS if values is not None else None  # a meter is read-only
 
     async def battery_action(self, fc, start, address, count, registers, values):
+        """Modbus callback of the battery: take a setpoint write, then fill the registers."""
         self._tick()
         if values is not None:
             if self.refuse_writes:
@@ -200,23 +260,32 @@ class SimulatedSite:
         return None
 
     async def control_action(self, fc, start, address, count, registers, values):
+        """Modbus callback of the fault control unit: a write sets the fault flags."""
         if values is not None:
             regs = list(registers[:2])
-            regs[address - start:address - start + len(values)] = values
+            regs[address - start : address - start + len(values)] = values
             self.garbage, self.refuse_writes = regs[0], bool(regs[1])
         return None
 
     def devices(self, meter_unit: int, battery_unit: int, control_unit: int) -> list[SimDevice]:
+        """The three simulated devices (meter, battery, fault control) with these unit ids."""
+
         def block(image):
             return [SimData(image.start, count=image.count, values=0, datatype=DataType.REGISTERS)]
 
-        return [SimDevice(meter_unit, simdata=block(self.meter), action=self.meter_action),
-                SimDevice(battery_unit, simdata=block(self.battery), action=self.battery_action),
-                SimDevice(control_unit, simdata=[SimData(0, count=2, values=0, datatype=DataType.REGISTERS)],
-                          action=self.control_action)]
+        return [
+            SimDevice(meter_unit, simdata=block(self.meter), action=self.meter_action),
+            SimDevice(battery_unit, simdata=block(self.battery), action=self.battery_action),
+            SimDevice(
+                control_unit,
+                simdata=[SimData(0, count=2, values=0, datatype=DataType.REGISTERS)],
+                action=self.control_action,
+            ),
+        ]
 
 
 def parse_args(argv=None):
+    """The command line options."""
     from ament_index_python.packages import get_package_share_directory
 
     share = pathlib.Path(get_package_share_directory("ems_gateway")) / "config"
@@ -227,7 +296,12 @@ def parse_args(argv=None):
     p.add_argument("--phase", default="3")
     p.add_argument("--building", default="11")
     p.add_argument("--period", type=float, default=3600.0, help="wall seconds per data hour")
-    p.add_argument("--epoch", type=float, default=0.0, help="wall time (unix s) at which --epoch-step starts; 0: now")
+    p.add_argument(
+        "--epoch",
+        type=float,
+        default=0.0,
+        help="wall time (unix s) at which --epoch-step starts; 0: now",
+    )
     p.add_argument("--epoch-step", type=int, default=0)
     p.add_argument("--substeps", type=int, default=60)
     p.add_argument("--soc0", type=float, default=0.0, help="initial SOC [kWh]")
@@ -236,19 +310,37 @@ def parse_args(argv=None):
     p.add_argument("--meter-unit", type=int, default=1)
     p.add_argument("--battery-unit", type=int, default=2)
     p.add_argument("--control-unit", type=int, default=250)
-    p.add_argument("--state-file", default="", help="persist the device state here (kept across restarts)")
+    p.add_argument(
+        "--state-file", default="", help="persist the device state here (kept across restarts)"
+    )
     return p.parse_args(argv)
 
 
 async def serve(args) -> None:
+    """Serve the simulated devices over Modbus TCP until SIGTERM or SIGINT."""
     data = load_phase(args.phase, [args.building])
-    sim = SiteSimulator(data.non_shiftable_load_kwh[:, 0], data.solar_generation_kwh[:, 0], data.batteries[0],
-                        args.epoch or time.time(), args.epoch_step, args.period, args.substeps, args.soc0)
+    sim = SiteSimulator(
+        data.non_shiftable_load_kwh[:, 0],
+        data.solar_generation_kwh[:, 0],
+        data.batteries[0],
+        args.epoch or time.time(),
+        args.epoch_step,
+        args.period,
+        args.substeps,
+        args.soc0,
+    )
     if args.state_file and os.path.exists(args.state_file):
         sim.restore(json.loads(pathlib.Path(args.state_file).read_text()))
-    site = SimulatedSite(sim, load_register_map(args.meter_map), load_register_map(args.battery_map), args.state_file)
-    server = ModbusTcpServer(site.devices(args.meter_unit, args.battery_unit, args.control_unit),
-                             address=(args.host, args.port))
+    site = SimulatedSite(
+        sim,
+        load_register_map(args.meter_map),
+        load_register_map(args.battery_map),
+        args.state_file,
+    )
+    server = ModbusTcpServer(
+        site.devices(args.meter_unit, args.battery_unit, args.control_unit),
+        address=(args.host, args.port),
+    )
     await server.serve_forever(background=True)
     port = server.transport.sockets[0].getsockname()[1]
     if args.port_file:
@@ -265,6 +357,7 @@ async def serve(args) -> None:
 
 
 def main(argv=None):
+    """Command line entry point."""
     asyncio.run(serve(parse_args(argv if argv is not None else sys.argv[1:])))
 
 

@@ -1,10 +1,11 @@
-"""The site: its configuration file, its hourly metering, and the site data the devices do not give.
+"""The site: its configuration file, its hourly metering, and the site data devices do not give.
 
 Pure core (no ROS). Hourly energies come from the devices' energy counters read at each hour
 boundary: hour k-1 = counters at k minus counters at k-1, so nothing is lost between control
 ticks. What the meters cannot tell (tariff, carbon intensity for the next Hp hours, weather and
 calendar for the forecaster) comes from :class:`SiteData`, here the CityLearn phase data.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -26,12 +27,16 @@ class SiteConfigError(ValueError):
 
 @dataclasses.dataclass(frozen=True)
 class DeviceConfig:
+    """One device of a building: where it answers and its register map."""
+
     endpoint: Endpoint
     register_map: RegisterMap
 
 
 @dataclasses.dataclass(frozen=True)
 class BuildingConfig:
+    """One building of the site file: its meter, its battery and the battery's ratings."""
+
     building_id: str
     meter: DeviceConfig
     battery: DeviceConfig
@@ -41,6 +46,7 @@ class BuildingConfig:
 
 
 def load_site(path: str | pathlib.Path) -> list[BuildingConfig]:
+    """Read and check a site file; SiteConfigError names the field."""
     path = pathlib.Path(path)
     try:
         doc = yaml.safe_load(path.read_text())
@@ -50,7 +56,11 @@ def load_site(path: str | pathlib.Path) -> list[BuildingConfig]:
     def fail(field, why):
         raise SiteConfigError(f"{path}: {field}: {why}")
 
-    if not isinstance(doc, dict) or not isinstance(doc.get("buildings"), list) or not doc["buildings"]:
+    if (
+        not isinstance(doc, dict)
+        or not isinstance(doc.get("buildings"), list)
+        or not doc["buildings"]
+    ):
         fail("buildings", "expected a non-empty list of buildings")
     out = []
     for i, b in enumerate(doc["buildings"]):
@@ -72,14 +82,24 @@ def load_site(path: str | pathlib.Path) -> list[BuildingConfig]:
                 fail(f"{field}.register_map", "expected a file name (relative to the site file)")
             regmap = load_register_map(path.parent / d["register_map"])
             if regmap.model != kind:
-                fail(f"{field}.register_map", f"{d['register_map']} is a {regmap.model} map, not a {kind} map")
+                fail(
+                    f"{field}.register_map",
+                    f"{d['register_map']} is a {regmap.model} map, not a {kind} map",
+                )
             devices[kind] = DeviceConfig(Endpoint(d["host"], d["port"], d["unit_id"]), regmap)
         battery = b["battery"]
         numbers = {}
-        for key, default, lo, hi in (("max_charge_kw", None, 0, math.inf), ("max_discharge_kw", None, 0, math.inf),
-                                     ("efficiency", 0.9, 0, 1)):
+        for key, default, lo, hi in (
+            ("max_charge_kw", None, 0, math.inf),
+            ("max_discharge_kw", None, 0, math.inf),
+            ("efficiency", 0.9, 0, 1),
+        ):
             value = battery.get(key, default)
-            if not isinstance(value, (int, float)) or isinstance(value, bool) or not lo < value <= hi:
+            if (
+                not isinstance(value, (int, float))
+                or isinstance(value, bool)
+                or not lo < value <= hi
+            ):
                 fail(f"{where}.battery.{key}", f"expected a number in ({lo}, {hi}], got {value!r}")
             numbers[key] = float(value)
         out.append(BuildingConfig(b["id"], devices["meter"], devices["battery"], **numbers))
@@ -102,7 +122,12 @@ class HourValues:
     nominal_power_kw: float
 
 
-ENERGY_FIELDS = ("non_shiftable_load_kwh", "solar_generation_kwh", "battery_energy_kwh", "net_consumption_kwh")
+ENERGY_FIELDS = (
+    "non_shiftable_load_kwh",
+    "solar_generation_kwh",
+    "battery_energy_kwh",
+    "net_consumption_kwh",
+)
 STATE_FIELDS = ("soc_kwh", "capacity_kwh", "nominal_power_kw")
 COUNTERS = ("import_energy", "export_energy", "pv_energy", "charge_energy", "discharge_energy")
 
@@ -116,10 +141,11 @@ def battery_state(battery: dict) -> tuple[float, float, float]:
 class HourMeter:
     """One building's hourly energies from the counters read at each hour boundary.
 
-    ``close_hour(k, meter, battery)`` takes the decoded readings at the start of hour k (None when a
-    device could not be read) and returns hour k-1's values, the fields it had to hold from the last
-    good hour (stale), and (event kind, text) notes. After an outage the first good difference spans
-    several hours and is reported as their mean. A counter that goes backwards (a reset) is rejected.
+    ``close_hour(k, meter, battery)`` takes the decoded readings at the start of hour k (None when
+    a device could not be read) and returns hour k-1's values, the fields it had to hold from the
+    last good hour (stale), and (event kind, text) notes. After an outage the first good difference
+    spans several hours and is reported as their mean. A counter that goes backwards (a reset) is
+    rejected.
     """
 
     def __init__(self):
@@ -127,6 +153,7 @@ class HourMeter:
         self.last: HourValues | None = None
 
     def close_hour(self, step: int, meter: dict | None, battery: dict | None):
+        """Take the readings at the start of hour ``step``: (hour values, stale fields, notes)."""
         notes: list[tuple[str, str]] = []
         counters = None
         if meter is not None and battery is not None:
@@ -137,15 +164,30 @@ class HourMeter:
             delta = counters - self.baseline[1]
             if np.any(delta < 0):
                 bad = [c for c, d in zip(COUNTERS, delta) if d < 0]
-                notes.append(("register_rejected", f"counter {', '.join(bad)} went backwards (device reset?): "
-                                                   "hour not measured"))
+                notes.append(
+                    (
+                        "register_rejected",
+                        f"counter {', '.join(bad)} went backwards (device reset?): "
+                        "hour not measured",
+                    )
+                )
             else:
                 imp, exp, pv, ch, dis = delta / hours
                 net, battery_kwh = imp - exp, ch - dis
-                energies = {"non_shiftable_load_kwh": net - battery_kwh + pv, "solar_generation_kwh": pv,
-                            "battery_energy_kwh": battery_kwh, "net_consumption_kwh": net}
+                energies = {
+                    "non_shiftable_load_kwh": net - battery_kwh + pv,
+                    "solar_generation_kwh": pv,
+                    "battery_energy_kwh": battery_kwh,
+                    "net_consumption_kwh": net,
+                }
                 if hours > 1:
-                    notes.append(("status", f"energies are the mean of the {hours} hours since the last good reading"))
+                    notes.append(
+                        (
+                            "status",
+                            f"energies are the mean of the {hours} hours "
+                            "since the last good reading",
+                        )
+                    )
         if counters is not None:
             self.baseline = (step, counters)
         state = None if battery is None else dict(zip(STATE_FIELDS, battery_state(battery)))
@@ -165,7 +207,9 @@ class HourMeter:
 
 
 class SiteData:
-    """Tariff, carbon intensity, weather and calendar by hour of the data (hour of year = step, wrapping)."""
+    """Tariff, carbon intensity, weather and calendar by hour of the data (hour of year = step,
+    wrapping).
+    """
 
     def __init__(self, data: CommunityData, price_horizon: int):
         if price_horizon < 1:
@@ -178,15 +222,19 @@ class SiteData:
         return np.arange(step, step + n) % self.data.n_hours
 
     def prices(self, step: int) -> np.ndarray:
+        """The tariff of the ``price_horizon`` hours from ``step`` on."""
         return self.data.price_per_kwh[self._hours(step, self.price_horizon)]
 
     def carbon(self, step: int) -> np.ndarray:
+        """The carbon intensity of the ``price_horizon`` hours from ``step`` on."""
         return self.data.carbon_kg_per_kwh[self._hours(step, self.price_horizon)]
 
     def previous_price(self, step: int) -> float:
+        """The tariff of the hour before ``step``."""
         return float(self.data.price_per_kwh[(step - 1) % self.data.n_hours])
 
     def previous_carbon(self, step: int) -> float:
+        """The carbon intensity of the hour before ``step``."""
         return float(self.data.carbon_kg_per_kwh[(step - 1) % self.data.n_hours])
 
     def exogenous(self, step: int) -> np.ndarray:

@@ -12,6 +12,7 @@ SDC_H) compare consecutive leads of one issue: the paper's 1/(H-1) sum_{i=2..H}.
 index ranges (PAPER.md notes the printed SDC ranges are swapped) and compares scenario sets by the
 1-D Wasserstein-1 distance at each target hour, i.e. by order statistics, not scenario labels.
 """
+
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,7 +32,9 @@ def mac_v(forecast_now, forecast_prev, shift=1):
     forecast_now [..., L] and forecast_prev [..., L'] as issued; the min(L, L' - shift) target
     hours both cover are compared: now[..., j] with prev[..., j + shift].
     """
-    now, prev = _overlap(np.asarray(forecast_now, dtype=float), np.asarray(forecast_prev, dtype=float), shift)
+    now, prev = _overlap(
+        np.asarray(forecast_now, dtype=float), np.asarray(forecast_prev, dtype=float), shift
+    )
     _same_shape(now, prev)
     return float(np.mean(np.abs(now - prev)))
 
@@ -71,9 +74,14 @@ def sdc_v(scen_now, scen_prev, shift=1):
 
     scen_now [..., N, H], scen_prev [..., M, H'] as issued (see the module docstring).
     """
-    now, prev = _overlap(np.asarray(scen_now, dtype=float), np.asarray(scen_prev, dtype=float), shift)
+    now, prev = _overlap(
+        np.asarray(scen_now, dtype=float), np.asarray(scen_prev, dtype=float), shift
+    )
     if now.ndim < 2 or now.shape[:-2] != prev.shape[:-2] or now.ndim != prev.ndim:
-        raise ValueError(f"scenario sets must be [..., N, H] with equal leading axes, got {now.shape}, {prev.shape}")
+        raise ValueError(
+            "scenario sets must be [..., N, H] with equal leading axes, "
+            f"got {now.shape}, {prev.shape}"
+        )
     return float(np.mean(_w1_sets(now, prev)))
 
 
@@ -114,19 +122,26 @@ def pit_histogram(actual, scenarios, bins=PIT_BINS):
     ties = (scenarios == actual[..., None, :]).sum(axis=-2).ravel()
     a, b = below / (n + 1), (below + ties + 1) / (n + 1)
     edges = np.linspace(0.0, 1.0, bins + 1)
-    overlap = np.clip(np.minimum(b[:, None], edges[1:]) - np.maximum(a[:, None], edges[:-1]), 0.0, None)
+    overlap = np.clip(
+        np.minimum(b[:, None], edges[1:]) - np.maximum(a[:, None], edges[:-1]), 0.0, None
+    )
     return (overlap / (b - a)[:, None]).sum(axis=0)
 
 
 def _scenario_pair(actual, scenarios):
     actual, scenarios = np.asarray(actual, dtype=float), np.asarray(scenarios, dtype=float)
     if scenarios.ndim < 2 or scenarios.shape[:-2] + scenarios.shape[-1:] != actual.shape:
-        raise ValueError(f"scenarios must be [..., N, H] for actual [..., H], got {scenarios.shape}, {actual.shape}")
+        raise ValueError(
+            "scenarios must be [..., N, H] for actual [..., H], "
+            f"got {scenarios.shape}, {actual.shape}"
+        )
     return actual, scenarios
 
 
 def _w1_sets(a, b):
-    """W1 between sample sets along axis -2, for each remaining index: a [..., N, H], b [..., M, H].
+    """W1 between sample sets along axis -2, for each remaining index.
+
+    a [..., N, H], b [..., M, H].
 
     The distance is the integral over u in (0, 1] of |Q_a(u) - Q_b(u)| for the empirical quantile
     functions, which are steps at u = i/N and j/M. Integer breakpoints (in units of 1/(N M)) keep
@@ -158,8 +173,11 @@ def _overlap(now, prev, shift):
         raise ValueError(f"shift must be >= 0, got {shift}")
     common = min(now.shape[-1], prev.shape[-1] - shift)
     if common < 1:
-        raise ValueError(f"issues {shift} h apart with horizons {now.shape[-1]}, {prev.shape[-1]} do not overlap")
-    return now[..., :common], prev[..., shift:shift + common]
+        raise ValueError(
+            f"issues {shift} h apart with horizons {now.shape[-1]}, {prev.shape[-1]} "
+            "do not overlap"
+        )
+    return now[..., :common], prev[..., shift : shift + common]
 
 
 @dataclass
@@ -194,19 +212,33 @@ class ForecastTracker:
         self.end_step = end_step
         self._pending = {}  # origin -> _Pending
         self._last = None  # (origin, point, scenarios) of the previous forecast
-        self._sums = {name: 0.0 for name in ("mae", "mac_v", "mac_h", "es", "sdc_v", "sdc_h",
-                                              "coverage_80", "coverage_90")}
+        self._sums = {
+            name: 0.0
+            for name in (
+                "mae",
+                "mac_v",
+                "mac_h",
+                "es",
+                "sdc_v",
+                "sdc_h",
+                "coverage_80",
+                "coverage_90",
+            )
+        }
         self._pit = np.zeros(PIT_BINS)
         self._counts = dict.fromkeys(self._sums, 0)
         self._lead_sums = np.zeros(0)
         self._lead_counts = np.zeros(0, dtype=int)
 
     def add_forecast(self, step, point, scenarios=None):
+        """Record the forecast used at origin ``step`` and score its stability against the last."""
         point = np.atleast_2d(np.asarray(point, dtype=float))
         if scenarios is not None:
             scenarios = np.asarray(scenarios, dtype=float)
             if scenarios.ndim != 3 or scenarios.shape[1:] != point.shape:
-                raise ValueError(f"scenarios must be [N, B, L] for point {point.shape}, got {scenarios.shape}")
+                raise ValueError(
+                    f"scenarios must be [N, B, L] for point {point.shape}, got {scenarios.shape}"
+                )
             scenarios = scenarios.transpose(1, 0, 2)  # [B, N, L]: metrics reduce over leading axes
         if self._last is not None and step <= self._last[0]:
             raise ValueError(f"origins must increase: {step} after {self._last[0]}")
@@ -217,13 +249,18 @@ class ForecastTracker:
         if point.shape[-1] == 0:
             return
         self._score_stability(step, point, scenarios)
-        self._pending[step] = _Pending(point, scenarios, np.zeros(point.shape), np.zeros(point.shape[-1], dtype=bool))
+        self._pending[step] = _Pending(
+            point, scenarios, np.zeros(point.shape), np.zeros(point.shape[-1], dtype=bool)
+        )
 
     def observe_actual(self, step, actual_b):
+        """Fill in the actuals [B] of hour ``step`` and score every forecast it completes."""
         actual_b = np.asarray(actual_b, dtype=float)
         for origin, entry in list(self._pending.items()):
             lead = step - origin
-            if lead >= len(entry.seen):  # an hour it needed was never observed: it cannot be scored
+            if lead >= len(
+                entry.seen
+            ):  # an hour it needed was never observed: it cannot be scored
                 del self._pending[origin]
                 continue
             if lead < 0 or entry.seen[lead]:
@@ -237,7 +274,8 @@ class ForecastTracker:
     def summary(self):
         """Metrics so far: mae, mae_by_lead (list), mac_v, mac_h, es, sdc_v, sdc_h, coverage_80
         (10-90 % interval), coverage_90 (5-95 %) and pit (list: share of targets per PIT bin);
-        None (or an empty list) if none yet."""
+        None (or an empty list) if none yet.
+        """
         out = {name: self._sums[name] / n if n else None for name, n in self._counts.items()}
         out["mae_by_lead"] = (self._lead_sums / self._lead_counts).tolist()
         total = self._pit.sum()

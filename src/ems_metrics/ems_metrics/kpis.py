@@ -1,4 +1,4 @@
-"""CityLearn 2022 district KPIs (DESIGN.md section 5), batch and online.
+"""CityLearn 2022 district KPIs (docs/design.md section 5), batch and online.
 
 The quantities are those of CityLearn 1.8.0's ``cost_function.CostFunction`` applied to district
 series, as the 2022 challenge (CityLearn 1.3.6) scored a district:
@@ -15,6 +15,7 @@ one_minus_load_factor), score = mean(cost, carbon, grid), score_no_switching = m
 A ratio whose no-battery quantity is 0 (e.g. ramping after a single hour) is NaN: it is undefined.
 The un-normalised values are returned too, as ``<name>_raw`` and ``<name>_no_battery``.
 """
+
 import math
 
 import numpy as np
@@ -70,10 +71,16 @@ def district_kpis(net_kwh, net_no_battery_kwh, price, carbon, window=LOAD_FACTOR
     price = np.asarray(price, dtype=float)
     carbon = np.asarray(carbon, dtype=float)
     if net.ndim != 2 or net.shape != base.shape or net.shape[0] == 0:
-        raise ValueError(f"net and no-battery net must both be [T>0, B], got {net.shape}, {base.shape}")
+        raise ValueError(
+            f"net and no-battery net must both be [T>0, B], got {net.shape}, {base.shape}"
+        )
     if price.shape != (net.shape[0],) or carbon.shape != (net.shape[0],):
-        raise ValueError(f"price and carbon must be [T={net.shape[0]}], got {price.shape}, {carbon.shape}")
-    return normalised_kpis(_raw_kpis(net, price, carbon, window), _raw_kpis(base, price, carbon, window))
+        raise ValueError(
+            f"price and carbon must be [T={net.shape[0]}], got {price.shape}, {carbon.shape}"
+        )
+    return normalised_kpis(
+        _raw_kpis(net, price, carbon, window), _raw_kpis(base, price, carbon, window)
+    )
 
 
 class _RawAccumulator:
@@ -114,8 +121,12 @@ class _RawAccumulator:
         total, blocks = self.closed_blocks_sum, self.closed_blocks
         if self.hours % self.window:
             total, blocks = total + self._open_block_value(), blocks + 1
-        return {"cost": self.cost, "carbon": self.carbon, "ramping": self.ramping,
-                "one_minus_load_factor": total / blocks}
+        return {
+            "cost": self.cost,
+            "carbon": self.carbon,
+            "ramping": self.ramping,
+            "one_minus_load_factor": total / blocks,
+        }
 
 
 class KpiTracker:
@@ -130,18 +141,25 @@ class KpiTracker:
 
     @property
     def hours(self):
+        """Hours fed so far."""
         return self._run.hours
 
     def update(self, net_b, net_no_battery_b, price, carbon):
-        """Add one hour: net consumption per building [B] with and without batteries, price, carbon."""
+        """Add one hour: net consumption per building [B] with and without batteries, price,
+        carbon.
+        """
         net_b = np.asarray(net_b, dtype=float)
         net_no_battery_b = np.asarray(net_no_battery_b, dtype=float)
         if net_b.ndim != 1 or net_b.shape != net_no_battery_b.shape:
-            raise ValueError(f"net and no-battery net must both be [B], got {net_b.shape}, {net_no_battery_b.shape}")
+            raise ValueError(
+                f"net and no-battery net must both be [B], got {net_b.shape}, "
+                f"{net_no_battery_b.shape}"
+            )
         self._run.update(net_b, float(price), float(carbon))
         self._no_battery.update(net_no_battery_b, float(price), float(carbon))
 
     def result(self):
+        """The KPI dict of ``district_kpis`` over the hours fed so far."""
         if self.hours == 0:
             raise ValueError("no hours yet")
         return normalised_kpis(self._run.raw(), self._no_battery.raw())

@@ -2,11 +2,12 @@
 
 An observation published at the start of hour k carries hour k-1: it feeds the KPIs and the
 actuals. A forecast issued at origin o is scored as issued, and is also the *effective* forecast of
-hours o .. next_origin-1 (leads k-o .. k-o+H-1 at hour k, DESIGN.md section 4).
+hours o .. next_origin-1 (leads k-o .. k-o+H-1 at hour k, docs/design.md section 4).
 In a graph, a forecast may reach this node after the observation carrying its first target hour
 (two publishers, no order between them): recent actuals are kept and replayed to late forecasts,
 so the result does not depend on arrival order.
 """
+
 from __future__ import annotations
 
 import collections
@@ -19,6 +20,8 @@ from .kpis import KpiTracker
 
 
 class MetricsService:
+    """Forecast metrics and district KPIs of a run so far, fed one message at a time."""
+
     def __init__(self, horizon: int, end_step: int | None = None):
         self.horizon = int(horizon)
         self.kpis = KpiTracker()
@@ -26,22 +29,36 @@ class MetricsService:
         self.issued = ForecastTracker(end_step=end_step)
         self.last_step = None
         self.n_buildings: int | None = None  # fixed by the first observation or forecast accepted
-        self.last_forecast: tuple[int, int] | None = None  # (origin, next_origin) of the newest forecast
+        self.last_forecast: tuple[int, int] | None = (
+            None  # (origin, next_origin) of the newest forecast
+        )
         self.recent_actuals = collections.deque(maxlen=2 * self.horizon)  # (step, actual[B])
 
-    def on_observation(self, step, net_kwh, load_kwh, solar_kwh, previous_price, previous_carbon) -> dict:
+    def on_observation(
+        self, step, net_kwh, load_kwh, solar_kwh, previous_price, previous_carbon
+    ) -> dict:
+        """Take the observation of hour ``step`` and return the report; ValueError if unusable."""
         # Every check before any state changes: a rejected observation leaves no trace.
         step = int(step)
         if self.last_step is not None and step <= self.last_step:
-            raise ValueError(f"step: {step} is not after the last observation's {self.last_step} (a repeat or out of order)")
+            raise ValueError(
+                f"step: {step} is not after the last observation's {self.last_step} "
+                "(a repeat or out of order)"
+            )
         b = self.n_buildings
         net = _checked("net_consumption_kwh", net_kwh, b)
         b = net.shape[0]
-        uncontrollable = (_checked("non_shiftable_load_kwh", load_kwh, b)
-                          - _checked("solar_generation_kwh", solar_kwh, b))
-        for name, value in (("previous_price_per_kwh", previous_price), ("previous_carbon_kg_per_kwh", previous_carbon)):
+        uncontrollable = _checked("non_shiftable_load_kwh", load_kwh, b) - _checked(
+            "solar_generation_kwh", solar_kwh, b
+        )
+        for name, value in (
+            ("previous_price_per_kwh", previous_price),
+            ("previous_carbon_kg_per_kwh", previous_carbon),
+        ):
             if not 0.0 <= float(value) <= MAX_ABS:
-                raise ValueError(f"{name}: expected a finite value in [0, {MAX_ABS:g}], got {value}")
+                raise ValueError(
+                    f"{name}: expected a finite value in [0, {MAX_ABS:g}], got {value}"
+                )
         self.n_buildings = b
         self.kpis.update(net, uncontrollable, previous_price, previous_carbon)
         self.recent_actuals.append((step - 1, uncontrollable))
@@ -51,25 +68,40 @@ class MetricsService:
         return self.report()
 
     def on_forecast(self, origin_step, next_origin_step, point, scenarios=None) -> None:
-        """point [B, H_F], scenarios [N, B, H_F] or None; ValueError naming the field if unusable."""
+        """Point [B, H_F], scenarios [N, B, H_F] or None; ValueError naming the field if
+        unusable.
+        """
         origin_step, next_origin_step = int(origin_step), int(next_origin_step)
         point = np.asarray(point, float)
         if next_origin_step <= origin_step:
-            raise ValueError(f"next_origin_step: {next_origin_step} must follow origin_step {origin_step}")
+            raise ValueError(
+                f"next_origin_step: {next_origin_step} must follow origin_step {origin_step}"
+            )
         if self.last_forecast is not None and origin_step < self.last_forecast[1]:
-            raise ValueError(f"origin_step: {origin_step} is before the newest forecast's next_origin_step "
-                             f"{self.last_forecast[1]} (a repeat, out of order or overlapping)")
-        if point.ndim != 2 or (self.n_buildings is not None and point.shape[0] != self.n_buildings):
-            raise ValueError(f"point: expected [{self.n_buildings or 'B'}, H_F], got shape {point.shape}")
+            raise ValueError(
+                f"origin_step: {origin_step} is before the newest forecast's next_origin_step "
+                f"{self.last_forecast[1]} (a repeat, out of order or overlapping)"
+            )
+        if point.ndim != 2 or (
+            self.n_buildings is not None and point.shape[0] != self.n_buildings
+        ):
+            raise ValueError(
+                f"point: expected [{self.n_buildings or 'B'}, H_F], got shape {point.shape}"
+            )
         need = next_origin_step - origin_step + self.horizon - 1
         if point.shape[1] < need:
-            raise ValueError(f"horizon: {point.shape[1]} leads do not cover horizon {self.horizon} "
-                             f"for revision period {next_origin_step - origin_step} (need {need})")
+            raise ValueError(
+                f"horizon: {point.shape[1]} leads do not cover horizon {self.horizon} "
+                f"for revision period {next_origin_step - origin_step} (need {need})"
+            )
         _bounded("point", point)
         if scenarios is not None:
             scenarios = np.asarray(scenarios, float)
             if scenarios.ndim != 3 or scenarios.shape[1:] != point.shape:
-                raise ValueError(f"scenarios: expected [N, {point.shape[0]}, {point.shape[1]}], got shape {scenarios.shape}")
+                raise ValueError(
+                    f"scenarios: expected [N, {point.shape[0]}, {point.shape[1]}], "
+                    f"got shape {scenarios.shape}"
+                )
             _bounded("scenarios", scenarios)
         self.n_buildings = point.shape[0]
         self.last_forecast = (origin_step, next_origin_step)
@@ -77,7 +109,9 @@ class MetricsService:
         for k in range(origin_step, next_origin_step):
             lead = k - origin_step
             window = slice(lead, lead + self.horizon)
-            self.effective.add_forecast(k, point[:, window], None if scenarios is None else scenarios[:, :, window])
+            self.effective.add_forecast(
+                k, point[:, window], None if scenarios is None else scenarios[:, :, window]
+            )
         for step, actual in self.recent_actuals:  # hours that arrived before this forecast
             if step >= origin_step:
                 self.issued.observe_actual(step, actual)
@@ -85,9 +119,14 @@ class MetricsService:
 
     def on_observation_msg(self, msg) -> dict:
         """From a CommunityObservation (rclpy's, or rosbags' from a bag: same field names)."""
-        return self.on_observation(msg.step, msg.net_consumption_kwh, msg.non_shiftable_load_kwh,
-                                   msg.solar_generation_kwh, msg.previous_price_per_kwh,
-                                   msg.previous_carbon_kg_per_kwh)
+        return self.on_observation(
+            msg.step,
+            msg.net_consumption_kwh,
+            msg.non_shiftable_load_kwh,
+            msg.solar_generation_kwh,
+            msg.previous_price_per_kwh,
+            msg.previous_carbon_kg_per_kwh,
+        )
 
     def on_forecast_msg(self, msg) -> None:
         """From a ScenarioForecast; a malformed one raises ValueError naming the field."""
@@ -96,7 +135,9 @@ class MetricsService:
             if value < 1:
                 raise ValueError(f"{name}: expected >= 1, got {value}")
         if self.n_buildings is not None and b != self.n_buildings:
-            raise ValueError(f"building_ids: {b} buildings, the observations have {self.n_buildings}")
+            raise ValueError(
+                f"building_ids: {b} buildings, the observations have {self.n_buildings}"
+            )
         point = np.asarray(msg.point, float)
         if point.size != b * h or not np.all(np.isfinite(point)):
             raise ValueError(f"point: expected {b}*{h} finite values, got {point.size}")
@@ -106,10 +147,14 @@ class MetricsService:
             if scenarios.size != n * b * h:
                 raise ValueError(f"scenarios: expected {n}*{b}*{h} values, got {scenarios.size}")
             scenarios = scenarios.reshape(n, b, h)
-        self.on_forecast(int(msg.origin_step), int(msg.next_origin_step), point.reshape(b, h), scenarios)
+        self.on_forecast(
+            int(msg.origin_step), int(msg.next_origin_step), point.reshape(b, h), scenarios
+        )
 
     def report(self) -> dict:
-        """Flat name -> value of everything known so far (NaN-free: unknown metrics are left out)."""
+        """Flat name -> value of everything known so far (NaN-free: unknown metrics are left
+        out).
+        """
         out = {}
         if self.kpis.hours:
             out.update({k: v for k, v in self.kpis.result().items() if not _missing(v)})
@@ -117,7 +162,9 @@ class MetricsService:
             summary = tracker.summary()
             by_lead, pit = summary.pop("mae_by_lead"), summary.pop("pit")
             out.update({f"{prefix}{k}": v for k, v in summary.items() if not _missing(v)})
-            out.update({f"{prefix}mae_lead_{i + 1}": v for i, v in enumerate(by_lead) if not _missing(v)})
+            out.update(
+                {f"{prefix}mae_lead_{i + 1}": v for i, v in enumerate(by_lead) if not _missing(v)}
+            )
             out.update({f"{prefix}pit_{i}": v for i, v in enumerate(pit)})
         return out
 
@@ -131,13 +178,18 @@ def _bounded(field: str, array: np.ndarray) -> None:
     if not np.all(np.isfinite(array)):
         raise ValueError(f"{field}: non-finite value")
     if array.size and np.max(np.abs(array)) > MAX_ABS:
-        raise ValueError(f"{field}: |value| {np.max(np.abs(array)):.3g} > {MAX_ABS:g} (wrong units?)")
+        raise ValueError(
+            f"{field}: |value| {np.max(np.abs(array)):.3g} > {MAX_ABS:g} (wrong units?)"
+        )
 
 
 def _checked(field: str, values, n: int | None) -> np.ndarray:
     array = np.asarray(values, float)
     if array.ndim != 1 or array.size < 1 or (n is not None and array.shape != (n,)):
-        raise ValueError(f"{field}: expected {n or 'one value per building (>= 1)'} values, got shape {array.shape}")
+        raise ValueError(
+            f"{field}: expected {n or 'one value per building (>= 1)'} values, "
+            f"got shape {array.shape}"
+        )
     _bounded(field, array)
     return array
 

@@ -1,40 +1,38 @@
-"""Build the planner from parameters (shared by the node and the in-process runner)."""
+"""Build the planner from a run's settings (shared by the node and the in-process runner)."""
+
 from __future__ import annotations
+
+from ems_core import settings
+from ems_core.schedule import ReplanSchedule
 
 from .fhc import FhcProblem
 from .planner import Planner
 
-SWITCHING_WEIGHT = 0.5
-# CityLearn's battery charges and discharges at 0.83 round-trip below 30 % of its power rating,
-# where ~95 % of the hours of a run fall: plan with that one-way efficiency, sqrt(0.83).
-DEFAULT_MODEL_EFFICIENCY = 0.83 ** 0.5
-
-
-def as_bool(value) -> bool:
-    if isinstance(value, bool):
-        return value
-    text = str(value).strip().lower()
-    if text in ("true", "1", "yes", "on"):
-        return True
-    if text in ("false", "0", "no", "off"):
-        return False
-    raise ValueError(f"switching_costs: expected true or false, got {value!r}")
+SWITCHING_WEIGHT = 0.5  # the study's lambda
 
 
 def make_planner(params: dict, n_buildings: int) -> Planner:
-    """The planner for a config; its problem is built for the config's number of scenarios."""
-    n_scenarios = int(params.get("n_scenarios", 75)) if params.get("forecast") == "scenarios" else 1
-    v_f, v_o = int(params.get("v_f", 1)), int(params.get("v_o", 1))
-    if v_o > v_f:
-        raise ValueError(f"v_o: {v_o} must be <= v_f ({v_f})")
+    """The planner for a config (any subset of the standard keys; the rest at their defaults); its
+    problem is built for the config's number of scenarios.
+    """
+    cfg = settings.checked(
+        {**settings.defaults(), **{k: v for k, v in params.items() if k in settings.SPECS}}
+    )
+    if cfg["v_o"] > cfg["v_f"]:
+        raise ValueError(f"v_o: {cfg['v_o']} must be <= v_f ({cfg['v_f']})")
     problem = FhcProblem(
         n_buildings=n_buildings,
-        horizon=int(params.get("horizon", 24)),
-        n_scenarios=n_scenarios,
-        switching_weight=SWITCHING_WEIGHT if as_bool(params.get("switching_costs", True)) else 0.0,
-        solver=str(params.get("solver", "piqp")),
+        horizon=cfg["horizon"],
+        n_scenarios=cfg["n_scenarios"] if cfg["forecast"] == "scenarios" else 1,
+        switching_weight=SWITCHING_WEIGHT if cfg["switching_costs"] else 0.0,
+        solver=cfg["solver"],
     )
-    return Planner(problem, v_o, int(params.get("start_step", 0)) + 1,
-                   float(params.get("model_efficiency", DEFAULT_MODEL_EFFICIENCY)),
-                   int(params.get("plant_iterations", 0)), float(params.get("adaptive_revision_kwh", 0.0)),
-                   int(params.get("adaptive_max_v", 12)))
+    return Planner(
+        problem,
+        ReplanSchedule.for_run(cfg["start_step"], cfg["v_o"]),
+        cfg["model_efficiency"],
+        cfg["plant_iterations"],
+        cfg["adaptive_revision_kwh"],
+        cfg["adaptive_max_v"],
+        cfg["solve_budget_s"],
+    )

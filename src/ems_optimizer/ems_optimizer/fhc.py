@@ -1,6 +1,6 @@
 """Fixed Horizon Control battery schedule as one parametric CasADi problem (no ROS here).
 
-The LP of DESIGN.md section 5 is built once, symbolically in every input that changes from one
+The LP of docs/design.md section 5 is built once, symbolically in every input that changes from one
 solve to the next; each `solve` only evaluates the already-built solver with a new parameter
 vector and new variable bounds.
 
@@ -23,6 +23,7 @@ Decision vector x = [c, d, soc, X, u_p, u_e, u_r] (each flattened row-major from
 Without switching costs the ramp epigraph is left out: a variable with no cost and no upper
 bound would send an interior-point solver's barrier term to infinity.
 """
+
 from __future__ import annotations
 
 import time
@@ -31,11 +32,14 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from ems_core import settings
+from ems_core.status import SolveStatus
+
 # "piqp" (sparse proximal interior point, via casadi.qpsol) is exact and ~5-10x faster than
 # Ipopt here. Not offered: "osqp" (first order, not exact enough) and "highs", whose QP solver
 # cycles on this problem, printing "dimension mismatch" forever (cf. ERGO-Code/HiGHS#1583).
-SOLVERS = ("ipopt", "piqp")
-_SUCCESS = {"ipopt": "Solve_Succeeded", "piqp": "solved"}
+SOLVERS = settings.SOLVERS  # the names are the settings'
+_SUCCESS = {"ipopt": "Solve_Succeeded", "piqp": "solved"}  # each plugin's word for success
 
 # CityLearn's capacity-power curve [[0, 1], [0.8, 1], [1, 0.2]]: above 80 % SOC the power limit
 # falls linearly to 20 % of nominal, i.e. limit / P = CURVE_A - CURVE_B * SOC / C (and <= 1).
@@ -59,8 +63,13 @@ _CONIC_OPTS = {
     # 250 iterations (PIQP's default) fell short on 2 of 8759 hours of a year; 1000 leaves margin.
     # Condensing the inequalities into the KKT system keeps it the size of the schedule: ~15 %
     # faster at 75 scenarios than the full KKT; 1e-9 is still far inside the 1e-6 objective gap.
-    "piqp": {"piqp.eps_abs": 1e-9, "piqp.eps_rel": 1e-10, "piqp.max_iter": 1000, "piqp.verbose": False,
-             "piqp.kkt_solver": "sparse_ldlt_ineq_cond"},
+    "piqp": {
+        "piqp.eps_abs": 1e-9,
+        "piqp.eps_rel": 1e-10,
+        "piqp.max_iter": 1000,
+        "piqp.verbose": False,
+        "piqp.kkt_solver": "sparse_ldlt_ineq_cond",
+    },
 }
 
 
@@ -85,16 +94,24 @@ class FhcProblem:
     1e-6 already shifted it by up to 4e-7 relative in the tests, 1e-4 by up to 4e-3.
     """
 
-    def __init__(self, n_buildings: int, horizon: int = 24, n_scenarios: int = 1,
-                 switching_weight: float = 0.5, solver: str = "ipopt", epsilon: float = 1e-7,
-                 power_curve: bool = True):
+    def __init__(
+        self,
+        n_buildings: int,
+        horizon: int = 24,
+        n_scenarios: int = 1,
+        switching_weight: float = 0.5,
+        solver: str = "ipopt",
+        epsilon: float = 1e-7,
+        power_curve: bool = True,
+    ):
         if solver not in SOLVERS:
             raise ValueError(f"solver: expected one of {SOLVERS}, got {solver!r}")
         if min(n_buildings, horizon, n_scenarios) < 1:
             raise ValueError("n_buildings, horizon and n_scenarios must be >= 1")
         if not (np.isfinite(switching_weight) and switching_weight >= 0):
-            raise ValueError(f"switching_weight: expected a finite value >= 0, "
-                             f"got {switching_weight}")
+            raise ValueError(
+                f"switching_weight: expected a finite value >= 0, got {switching_weight}"
+            )
         if not (np.isfinite(epsilon) and epsilon > 0):
             raise ValueError(f"epsilon: expected a finite value > 0, got {epsilon}")
         B, H, N = n_buildings, horizon, n_scenarios
@@ -105,15 +122,22 @@ class FhcProblem:
 
         # Parameter vector, in this order; `solve` fills it from the same names. Pieces j = 1..N
         # of the cost and carbon functions (piece 0 is u >= 0, a bound); all N + 1 of the ramp's.
-        self._p_sizes = {"soc0": B, "eta": B * H, "power": B, "inv_capacity": B,
-                         "cost_slope": H * N, "cost_icpt": H * N,
-                         "carbon_slope": B * H * N, "carbon_icpt": B * H * N}
+        self._p_sizes = {
+            "soc0": B,
+            "eta": B * H,
+            "power": B,
+            "inv_capacity": B,
+            "cost_slope": H * N,
+            "cost_icpt": H * N,
+            "carbon_slope": B * H * N,
+            "carbon_icpt": B * H * N,
+        }
         if ramp:
             self._p_sizes.update(ramp_slope=H * (N + 1), ramp_icpt=H * (N + 1))
         p = ca.SX.sym("p", sum(self._p_sizes.values()))
         par, i = {}, 0
         for name, size in self._p_sizes.items():
-            par[name], i = p[i:i + size], i + size
+            par[name], i = p[i : i + size], i + size
 
         def mat(v, rows, cols):  # row-major flat vector -> (rows, cols)
             return ca.reshape(v, cols, rows).T
@@ -141,12 +165,16 @@ class FhcProblem:
         if power_curve:
             limit = col(par["power"]) * (CURVE_A - CURVE_B * soc_prev * col(par["inv_capacity"]))
             g_le += [ca.vec((c - limit).T), ca.vec((d - limit).T)]
-        g_le += [pieces(X, "cost", N) - epigraph(u_p, N),
-                 pieces(ca.vec((c - d).T), "carbon", N) - epigraph(u_e, N)]
+        g_le += [
+            pieces(X, "cost", N) - epigraph(u_p, N),
+            pieces(ca.vec((c - d).T), "carbon", N) - epigraph(u_e, N),
+        ]
         f = self.epsilon * (ca.sumsqr(c) + ca.sumsqr(d)) + ca.sum1(u_p) + ca.sum1(u_e)
         if ramp:
             u_r = parts[6]
-            step = X - ca.vertcat(0, X[:H - 1]) if H > 1 else X  # X[:-1] of a 1-vector is not empty
+            step = (
+                X - ca.vertcat(0, X[: H - 1]) if H > 1 else X
+            )  # X[:-1] of a 1-vector is not empty
             g_le += [pieces(step, "ramp", N + 1) - epigraph(u_r, N + 1)]
             f += ca.sum1(u_r)
         g = ca.vertcat(*g_eq, *g_le)
@@ -156,7 +184,7 @@ class FhcProblem:
         self._nx = x.numel()
         self._x0 = np.zeros(self._nx)
         self._lbx = np.zeros(self._nx)
-        self._lbx[3 * B * H:3 * B * H + H] = -np.inf  # X is free (within +-sum of power)
+        self._lbx[3 * B * H : 3 * B * H + H] = -np.inf  # X is free (within +-sum of power)
 
         problem = {"x": x, "p": p, "f": f, "g": g}
         if solver == "ipopt":
@@ -169,11 +197,28 @@ class FhcProblem:
         """The same problem for another number of scenarios (built anew)."""
         if n_scenarios == self.n_scenarios:
             return self
-        return FhcProblem(self.n_buildings, self.horizon, n_scenarios, self.switching_weight,
-                          self.solver, self.epsilon, self.power_curve)
+        return FhcProblem(
+            self.n_buildings,
+            self.horizon,
+            n_scenarios,
+            self.switching_weight,
+            self.solver,
+            self.epsilon,
+            self.power_curve,
+        )
 
-    def solve(self, soc0, capacity, nominal_power, efficiency, forecast, weights, price, carbon,
-              prev_district_net: float) -> FhcSolution:
+    def solve(
+        self,
+        soc0,
+        capacity,
+        nominal_power,
+        efficiency,
+        forecast,
+        weights,
+        price,
+        carbon,
+        prev_district_net: float,
+    ) -> FhcSolution:
         """Plan the next `horizon` hours.
 
         forecast[s, b, t] is scenario s's uncontrollable net load of building b in hour t (kWh);
@@ -181,11 +226,18 @@ class FhcProblem:
         price and carbon >= 0; prev_district_net the last measured district net consumption
         (the ramp before hour 0). soc0 is clipped into [0, capacity]: capacity fade can leave
         SOC a hair above capacity. efficiency is one-way, per building (B,) or per building and
-        hour (B, H) (a plant-aware planner's power-dependent efficiency). A solver failure is reported in `status`, never raised.
+        hour (B, H) (a plant-aware planner's power-dependent efficiency). A solver failure is
+        reported in `status`, never raised.
         """
         B, H, N = self.n_buildings, self.horizon, self.n_scenarios
-        soc0, capacity, power = (_array(name, v, (B,)) for name, v in (
-            ("soc0", soc0), ("capacity", capacity), ("nominal_power", nominal_power)))
+        soc0, capacity, power = (
+            _array(name, v, (B,))
+            for name, v in (
+                ("soc0", soc0),
+                ("capacity", capacity),
+                ("nominal_power", nominal_power),
+            )
+        )
         eta = np.array(efficiency, dtype=float)
         if eta.shape == (B,):
             eta = np.repeat(eta[:, None], H, axis=1)
@@ -204,14 +256,17 @@ class FhcProblem:
             raise ValueError(f"efficiency: expected values in (0, 1], got {eta}")
         soc0 = np.clip(soc0, 0.0, capacity)
 
-        base_p, base_e, base_r = (np.where(np.abs(v) < 1e-12, 1.0, v) for v in
-                                  lp_terms(forecast, price, carbon, prev))
+        base_p, base_e, base_r = (
+            np.where(np.abs(v) < 1e-12, 1.0, v) for v in lp_terms(forecast, price, carbon, prev)
+        )
         district = forecast.sum(axis=1)  # (N, H)
         values = {"soc0": soc0, "eta": eta, "power": power, "inv_capacity": 1.0 / capacity}
         values["cost_slope"], values["cost_icpt"] = pwl_pieces(
-            price[:, None] * (weights / base_p), district.T)
+            price[:, None] * (weights / base_p), district.T
+        )
         values["carbon_slope"], values["carbon_icpt"] = pwl_pieces(
-            carbon[None, :, None] * (weights / base_e), forecast.transpose(1, 2, 0))
+            carbon[None, :, None] * (weights / base_e), forecast.transpose(1, 2, 0)
+        )
         if "ramp_slope" in self._p_sizes:
             k_r = self.switching_weight * weights / base_r
             steps = np.diff(district, axis=1, prepend=prev).T  # (H, N)
@@ -220,23 +275,28 @@ class FhcProblem:
             values["ramp_icpt"] -= (steps @ k_r)[:, None]
         p = np.concatenate([np.asarray(values[k], float).ravel() for k in self._p_sizes])
         ubx = np.full(self._nx, np.inf)
-        ubx[:2 * B * H] = np.tile(np.repeat(power, H), 2)
-        ubx[2 * B * H:3 * B * H] = np.repeat(capacity, H)
+        ubx[: 2 * B * H] = np.tile(np.repeat(power, H), 2)
+        ubx[2 * B * H : 3 * B * H] = np.repeat(capacity, H)
 
         start = time.perf_counter()
-        result = self._solver(x0=self._x0, p=p, lbx=self._lbx, ubx=ubx, lbg=self._lbg,
-                              ubg=self._ubg)
+        result = self._solver(
+            x0=self._x0, p=p, lbx=self._lbx, ubx=ubx, lbg=self._lbg, ubg=self._ubg
+        )
         solve_time = time.perf_counter() - start
         stats = self._solver.stats()
         xs = np.asarray(result["x"]).ravel()
-        c, d, soc = (xs[k * B * H:(k + 1) * B * H].reshape(B, H) for k in range(3))
+        c, d, soc = (xs[k * B * H : (k + 1) * B * H].reshape(B, H) for k in range(3))
         energy = c - d
         status = str(stats.get("return_status", "failed"))
         if status == _SUCCESS[self.solver]:
-            status = "optimal" if np.all(np.isfinite(xs)) else "non-finite solution"
+            status = (
+                SolveStatus.OPTIMAL.value if np.all(np.isfinite(xs)) else "non-finite solution"
+            )
         terms = lp_terms(forecast + energy, price, carbon, prev)
-        objective = float(weights @ (terms[0] / base_p + terms[1] / base_e
-                                     + self.switching_weight * terms[2] / base_r))
+        objective = float(
+            weights
+            @ (terms[0] / base_p + terms[1] / base_e + self.switching_weight * terms[2] / base_r)
+        )
         return FhcSolution(energy, soc, objective, status, solve_time, self.solver)
 
 

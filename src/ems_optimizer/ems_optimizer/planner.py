@@ -1,15 +1,21 @@
-"""When to re-plan and with which forecast (DESIGN.md section 4), around an ``FhcProblem``.
+"""When to re-plan and with which forecast (docs/design.md section 4), around an ``FhcProblem``.
 
-The planner re-plans at hours with (k - first_step) % v_o == 0, using the *effective forecast* of
+The planner re-plans on the run's ``ReplanSchedule``, using the *effective forecast* of
 hour k: the latest forecast issued at origin o <= k whose revision period still covers k
 (k < next_origin), leads (k - o) .. (k - o + H - 1). Observations and forecasts may arrive in
-either order; a plan is produced as soon as both are there. Pure core: plain arrays in and out.
+either order; a plan is produced as soon as both are there. A solve slower than
+``solve_budget_s`` is not trusted to arrive in time: its plan is refused here (status "over time
+budget"), so every runner applies the same fallback. Pure core: plain arrays in and out.
 """
+
 from __future__ import annotations
 
 import dataclasses
 
 import numpy as np
+
+from ems_core.schedule import ReplanSchedule
+from ems_core.status import SolveStatus, is_optimal
 
 from .fhc import FhcProblem, FhcSolution
 from .plant import one_way_efficiency
@@ -30,9 +36,20 @@ class PlanningState:
 
     @classmethod
     def from_observation(cls, obs) -> "PlanningState":
-        """From a CommunityObservation message or the simulator's Observation (same field names)."""
-        arrays = {f: np.asarray(getattr(obs, f), float) for f in (
-            "soc_kwh", "capacity_kwh", "nominal_power_kw", "efficiency", "price_per_kwh", "carbon_kg_per_kwh")}
+        """From a CommunityObservation message or the simulator's Observation (same field
+        names).
+        """
+        arrays = {
+            f: np.asarray(getattr(obs, f), float)
+            for f in (
+                "soc_kwh",
+                "capacity_kwh",
+                "nominal_power_kw",
+                "efficiency",
+                "price_per_kwh",
+                "carbon_kg_per_kwh",
+            )
+        }
         net = np.asarray(obs.net_consumption_kwh, float)
         n = net.shape[0]
         for name, value in arrays.items():
@@ -51,7 +68,10 @@ class PlanningState:
             if np.any(arrays[name] <= 0):
                 raise ValueError(f"{name}: expected values > 0, got {arrays[name].tolist()}")
         if np.any(arrays["efficiency"] <= 0) or np.any(arrays["efficiency"] > 1):
-            raise ValueError(f"efficiency: expected round-trip efficiencies in (0, 1], got {arrays['efficiency'].tolist()}")
+            raise ValueError(
+                "efficiency: expected round-trip efficiencies in (0, 1], "
+                f"got {arrays['efficiency'].tolist()}"
+            )
         for name in ("price_per_kwh", "carbon_kg_per_kwh"):
             if arrays[name].ndim != 1 or np.any(arrays[name] < 0):
                 raise ValueError(f"{name}: expected a list of values >= 0")
@@ -60,6 +80,8 @@ class PlanningState:
 
 @dataclasses.dataclass(frozen=True)
 class EffectiveForecast:
+    """A forecast issued at ``origin_step`` and in force until ``next_origin_step``."""
+
     origin_step: int
     next_origin_step: int
     scenarios: np.ndarray  # [N, B, H_F]
@@ -68,6 +90,8 @@ class EffectiveForecast:
 
 @dataclasses.dataclass(frozen=True)
 class PlanResult:
+    """The planner's answer for hour ``origin_step``: a battery plan, or a failure status."""
+
     origin_step: int
     commit_steps: int
     forecast_origin_step: int
@@ -80,7 +104,8 @@ class PlanResult:
 
     @property
     def ok(self) -> bool:
-        return self.status == "optimal"
+        """Whether the solve was optimal, so the plan can be used."""
+        return is_optimal(self.status)
 
 
 class Planner:
@@ -94,65 +119,117 @@ class Planner:
     planner re-solves only if the forecast of the hours the current plan still covers has been
     revised by more than theta (the largest change of the district's expected net load), or the
     plan is ``adaptive_max_v`` hours old; otherwise it re-issues the current plan from this hour
-    (solver "committed"), i.e. the commitment grows while the forecasts hold still."""
+    (solver "committed"), i.e. the commitment grows while the forecasts hold still.
+    """
 
-    def __init__(self, problem: FhcProblem, v_o: int, first_step: int, model_efficiency: float = 0.0,
-                 plant_iterations: int = 0, adaptive_revision_kwh: float = 0.0, adaptive_max_v: int = 12):
-        if v_o < 1:
-            raise ValueError(f"v_o: must be >= 1, got {v_o}")
+    def __init__(
+        self,
+        problem: FhcProblem,
+        schedule: ReplanSchedule,
+        model_efficiency: float = 0.0,
+        plant_iterations: int = 0,
+        adaptive_revision_kwh: float = 0.0,
+        adaptive_max_v: int = 12,
+        solve_budget_s: float = 0.0,
+    ):
+        v_o = schedule.v_o
+        if solve_budget_s < 0:
+            raise ValueError(f"solve_budget_s: must be >= 0 (0 = no budget), got {solve_budget_s}")
         if not 0.0 <= model_efficiency <= 1.0:
-            raise ValueError(f"model_efficiency: expected 0 (from the community) or a value in (0, 1], got {model_efficiency}")
+            raise ValueError(
+                "model_efficiency: expected 0 (from the community) or a value in (0, 1], "
+                f"got {model_efficiency}"
+            )
         if plant_iterations < 0:
             raise ValueError(f"plant_iterations: expected a value >= 0, got {plant_iterations}")
         if adaptive_revision_kwh < 0 or (adaptive_revision_kwh > 0 and v_o != 1):
-            raise ValueError(f"adaptive_revision_kwh: expected 0 (off) or > 0 with v_o = 1, got {adaptive_revision_kwh} "
-                             f"with v_o = {v_o}")
+            raise ValueError(
+                "adaptive_revision_kwh: expected 0 (off) or > 0 with v_o = 1, "
+                f"got {adaptive_revision_kwh} "
+                f"with v_o = {v_o}"
+            )
         if adaptive_revision_kwh and not 1 <= adaptive_max_v <= problem.horizon:
-            raise ValueError(f"adaptive_max_v: expected 1 .. horizon ({problem.horizon}), got {adaptive_max_v}")
+            raise ValueError(
+                f"adaptive_max_v: expected 1 .. horizon ({problem.horizon}), got {adaptive_max_v}"
+            )
         self.model_efficiency = float(model_efficiency)
         self.plant_iterations = int(plant_iterations)
-        self.adaptive_revision_kwh, self.adaptive_max_v = float(adaptive_revision_kwh), int(adaptive_max_v)
+        self.adaptive_revision_kwh, self.adaptive_max_v = (
+            float(adaptive_revision_kwh),
+            int(adaptive_max_v),
+        )
         self._committed = None  # (the plan re-solved last, the district forecast [H] it used)
         self.problem = problem
         self._problems = {problem.n_scenarios: problem}
-        self.v_o = int(v_o)
-        self.first_step = int(first_step)
+        self.schedule = schedule
+        self.solve_budget_s = float(solve_budget_s)
         self.forecasts: list[EffectiveForecast] = []
         self.pending: PlanningState | None = None
         self.last_planned_step: int | None = None
 
     @property
     def horizon(self) -> int:
+        """The planning horizon in hours."""
         return self.problem.horizon
 
+    @property
+    def v_o(self) -> int:
+        """The commitment period: hours each plan commits to."""
+        return self.schedule.v_o
+
     def is_replan_step(self, step: int) -> bool:
-        return step >= self.first_step and (step - self.first_step) % self.v_o == 0
+        """Whether hour ``step`` gets a new plan (the schedule's rule)."""
+        return self.schedule.is_replan(step)
 
     def on_forecast(self, forecast: EffectiveForecast) -> PlanResult | None:
         """Take a forecast; one whose origin is not after the newest one's (a repeat, or out of
         order) or whose origin hour was already planned without it (late) is refused, and the
-        forecasts already held stay in use."""
+        forecasts already held stay in use.
+        """
         if self.forecasts and forecast.origin_step <= self.forecasts[-1].origin_step:
-            raise ValueError(f"origin_step: {forecast.origin_step} is not after the newest forecast's "
-                             f"{self.forecasts[-1].origin_step} (a repeat or out of order): ignored")
-        if self.last_planned_step is not None and forecast.origin_step <= self.last_planned_step:
-            raise ValueError(f"origin_step: {forecast.origin_step} came after hour {self.last_planned_step} "
-                             f"was planned without it (late): ignored")
-        if forecast.scenarios.ndim == 3 and forecast.scenarios.shape[1] != self.problem.n_buildings:
-            raise ValueError(f"building_ids: the forecast has {forecast.scenarios.shape[1]} buildings, "
-                             f"the planner {self.problem.n_buildings}")
-        n = forecast.scenarios.shape[0] if forecast.scenarios.ndim == 3 else -1
-        if forecast.weights.shape != (n,) or not np.all(np.isfinite(forecast.weights)) or np.any(forecast.weights <= 0):
-            raise ValueError(f"weights: expected {n} finite values > 0, got shape {forecast.weights.shape}")
-        if forecast.scenarios.ndim != 3 or forecast.scenarios.shape[2] < forecast.next_origin_step - forecast.origin_step + self.horizon - 1:
             raise ValueError(
-                f"scenarios: shape {forecast.scenarios.shape} does not cover horizon {self.horizon} "
+                f"origin_step: {forecast.origin_step} is not after the newest forecast's "
+                f"{self.forecasts[-1].origin_step} (a repeat or out of order): ignored"
+            )
+        if self.last_planned_step is not None and forecast.origin_step <= self.last_planned_step:
+            raise ValueError(
+                f"origin_step: {forecast.origin_step} came after hour {self.last_planned_step} "
+                f"was planned without it (late): ignored"
+            )
+        if (
+            forecast.scenarios.ndim == 3
+            and forecast.scenarios.shape[1] != self.problem.n_buildings
+        ):
+            raise ValueError(
+                f"building_ids: the forecast has {forecast.scenarios.shape[1]} buildings, "
+                f"the planner {self.problem.n_buildings}"
+            )
+        n = forecast.scenarios.shape[0] if forecast.scenarios.ndim == 3 else -1
+        if (
+            forecast.weights.shape != (n,)
+            or not np.all(np.isfinite(forecast.weights))
+            or np.any(forecast.weights <= 0)
+        ):
+            raise ValueError(
+                f"weights: expected {n} finite values > 0, got shape {forecast.weights.shape}"
+            )
+        if (
+            forecast.scenarios.ndim != 3
+            or forecast.scenarios.shape[2]
+            < forecast.next_origin_step - forecast.origin_step + self.horizon - 1
+        ):
+            raise ValueError(
+                f"scenarios: shape {forecast.scenarios.shape} does not cover "
+                f"horizon {self.horizon} "
                 f"for revision period {forecast.next_origin_step - forecast.origin_step}"
             )
-        self.forecasts = [f for f in self.forecasts if f.next_origin_step > forecast.origin_step] + [forecast]
+        self.forecasts = [
+            f for f in self.forecasts if f.next_origin_step > forecast.origin_step
+        ] + [forecast]
         return self._try_plan()
 
     def on_state(self, state: PlanningState) -> PlanResult | None:
+        """Take the community's state at a replan hour; a plan once its forecast is there too."""
         if not self.is_replan_step(state.step):
             return None
         self._check_horizon(state)
@@ -160,6 +237,7 @@ class Planner:
         return self._try_plan()
 
     def effective_forecast(self, step: int) -> EffectiveForecast | None:
+        """The forecast in force at hour ``step``, or None if none covers it."""
         for f in reversed(self.forecasts):
             if f.origin_step <= step < f.next_origin_step:
                 return f
@@ -171,7 +249,9 @@ class Planner:
             raise ValueError(f"soc_kwh: {state.soc_kwh.size} buildings, the planner has {b}")
         for name in ("price_per_kwh", "carbon_kg_per_kwh"):
             if getattr(state, name).shape[0] < self.horizon:
-                raise ValueError(f"{name}: {getattr(state, name).shape[0]} hours, need {self.horizon}")
+                raise ValueError(
+                    f"{name}: {getattr(state, name).shape[0]} hours, need {self.horizon}"
+                )
 
     def _try_plan(self) -> PlanResult | None:
         state = self.pending
@@ -187,16 +267,23 @@ class Planner:
         n = forecast.scenarios.shape[0]
         if n not in self._problems:
             self._problems[n] = self.problem.with_scenarios(n)
-        scenarios = forecast.scenarios[:, :, lead:lead + h]
+        scenarios = forecast.scenarios[:, :, lead : lead + h]
         district = None
         if self.adaptive_revision_kwh:  # only adaptive commitment compares forecasts
-            district = forecast.weights @ scenarios.sum(axis=1)  # [H] the expected district net load
+            district = forecast.weights @ scenarios.sum(
+                axis=1
+            )  # [H] the expected district net load
         if district is not None and self._committed is not None:
             kept = self._keep_committed(state.step, district)
             if kept is not None:
                 return kept
         solution = self._solve(self._problems[n], state, scenarios, forecast.weights)
-        ok = solution.status == "optimal"
+        status = solution.status
+        if is_optimal(status) and 0 < self.solve_budget_s < solution.solve_time_s:
+            status = SolveStatus.OVER_BUDGET.with_detail(
+                f"{solution.solve_time_s:.3g} s > {self.solve_budget_s:g} s"
+            )
+        ok = is_optimal(status)
         result = PlanResult(
             origin_step=state.step,
             commit_steps=self.v_o,
@@ -206,7 +293,7 @@ class Planner:
             objective=float(solution.objective) if ok else float("nan"),
             solve_time_s=solution.solve_time_s,
             solver=solution.solver,
-            status=solution.status,
+            status=str(status),
         )
         self._committed = (result, district) if ok and district is not None else None
         return result
@@ -222,24 +309,41 @@ class Planner:
             return None
         pad = np.zeros((plan.energy_kwh.shape[0], age))
         return dataclasses.replace(
-            plan, origin_step=step, energy_kwh=np.hstack([plan.energy_kwh[:, age:], pad]),
-            soc_kwh=np.hstack([plan.soc_kwh[:, age:], np.repeat(plan.soc_kwh[:, -1:], age, axis=1)]),
-            solve_time_s=0.0, solver="committed")
+            plan,
+            origin_step=step,
+            energy_kwh=np.hstack([plan.energy_kwh[:, age:], pad]),
+            soc_kwh=np.hstack(
+                [plan.soc_kwh[:, age:], np.repeat(plan.soc_kwh[:, -1:], age, axis=1)]
+            ),
+            solve_time_s=0.0,
+            solver="committed",
+        )
 
-    def _solve(self, problem: FhcProblem, state: PlanningState, scenarios: np.ndarray,
-               weights: np.ndarray) -> FhcSolution:
+    def _solve(
+        self, problem: FhcProblem, state: PlanningState, scenarios: np.ndarray, weights: np.ndarray
+    ) -> FhcSolution:
         h = self.horizon
-        eta = (np.full_like(state.efficiency, self.model_efficiency) if self.model_efficiency
-               else np.sqrt(state.efficiency))
+        eta = (
+            np.full_like(state.efficiency, self.model_efficiency)
+            if self.model_efficiency
+            else np.sqrt(state.efficiency)
+        )
         eta = np.repeat(eta[:, None], h, axis=1)
         spent, best = 0.0, None
         for _ in range(1 + self.plant_iterations):
             solution = problem.solve(
-                soc0=state.soc_kwh, capacity=state.capacity_kwh, nominal_power=state.nominal_power_kw,
-                efficiency=eta, forecast=scenarios, weights=weights, price=state.price_per_kwh[:h],
-                carbon=state.carbon_kg_per_kwh[:h], prev_district_net=state.previous_district_net_kwh)
+                soc0=state.soc_kwh,
+                capacity=state.capacity_kwh,
+                nominal_power=state.nominal_power_kw,
+                efficiency=eta,
+                forecast=scenarios,
+                weights=weights,
+                price=state.price_per_kwh[:h],
+                carbon=state.carbon_kg_per_kwh[:h],
+                prev_district_net=state.previous_district_net_kwh,
+            )
             spent += solution.solve_time_s
-            if solution.status != "optimal":
+            if not is_optimal(solution.status):
                 solution = best or solution  # a failed re-solve keeps the last good plan
                 break
             best = solution

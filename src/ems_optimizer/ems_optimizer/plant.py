@@ -10,6 +10,7 @@ the full community the iteration often does not settle: the LP's optimum is a ve
 when an hour's efficiency crosses a kink of the curve, so `Planner` stops after a set number of
 re-solves (docs/results.md has what it gains and costs).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -22,7 +23,7 @@ EFFICIENCY_SCALING = 0.5
 
 
 def one_way_efficiency(energy_kwh: np.ndarray, nominal_power_kw: np.ndarray) -> np.ndarray:
-    """eta of each planned hour: energy (B, H) against each battery's rating (B,)."""
+    """Eta of each planned hour: energy (B, H) against each battery's rating (B,)."""
     x, y = np.array(POWER_EFFICIENCY_CURVE).T
     ratio = np.abs(np.asarray(energy_kwh, float)) / np.asarray(nominal_power_kw, float)[:, None]
     return np.interp(np.minimum(ratio, 1.0), x, y) ** EFFICIENCY_SCALING

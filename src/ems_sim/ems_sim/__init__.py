@@ -1,1 +1,3 @@
-"""Simulated community: CityLearn 2022 data, CityLearn 1.8.0 battery physics, lock-step clock, MCAP log."""
+"""Simulated community: CityLearn 2022 data, CityLearn 1.8.0 battery physics, lock-step clock,
+MCAP log.
+"""

@@ -5,6 +5,7 @@ power limit, capacity fade, standby loss) and the same order of operations, so a
 requested energies gives the same SOC, applied energy and capacity as CityLearn itself; the test
 suite checks this against the real class. Energies are building side: +charge, -discharge, kWh.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -18,7 +19,10 @@ EFFICIENCY_SCALING = 0.5
 
 
 def _curve(points, x: float) -> float:
-    """Piecewise-linear lookup the way CityLearn does it (extrapolates past the last breakpoint)."""
+    """Piecewise-linear lookup the way CityLearn does it.
+
+    It extrapolates past the last breakpoint.
+    """
     xs = [p[0] for p in points]
     ys = [p[1] for p in points]
     idx = max(0, int(np.argmax(x <= np.asarray(xs))) - 1)
@@ -27,7 +31,10 @@ def _curve(points, x: float) -> float:
 
 @dataclasses.dataclass
 class Battery:
-    """One building's battery. ``charge`` applies a request and returns the energy really applied."""
+    """One building's battery.
+
+    ``charge`` applies a request and returns the energy really applied.
+    """
 
     capacity_kwh: float
     nominal_power_kw: float
@@ -47,14 +54,22 @@ class Battery:
     def max_power_kw(self) -> float:
         """Charge/discharge limit at the current SOC (capacity-power curve)."""
         soc_init = self.soc_kwh * (1.0 - self.loss_coefficient)
-        return self.nominal_power_kw * _curve(CAPACITY_POWER_CURVE, soc_init / self._previous_capacity_kwh)
+        return self.nominal_power_kw * _curve(
+            CAPACITY_POWER_CURVE, soc_init / self._previous_capacity_kwh
+        )
 
     def charge(self, energy_kwh: float) -> float:
-        """Apply a requested building-side energy for one hour; return the energy actually applied."""
+        """Apply a requested building-side energy for one hour.
+
+        Returns the energy actually applied.
+        """
         energy = float(energy_kwh)
         limit = self.max_power_kw()
         energy = min(energy, limit) if energy >= 0 else max(-limit, energy)
-        eta = _curve(POWER_EFFICIENCY_CURVE, abs(energy) / self.nominal_power_kw) ** EFFICIENCY_SCALING
+        eta = (
+            _curve(POWER_EFFICIENCY_CURVE, abs(energy) / self.nominal_power_kw)
+            ** EFFICIENCY_SCALING
+        )
         self.current_efficiency = eta
 
         soc_init = self.soc_kwh * (1.0 - self.loss_coefficient)
@@ -66,7 +81,12 @@ class Battery:
         applied = balance / eta if balance >= 0 else balance * eta
         self.soc_kwh = soc
 
-        fade = self.capacity_loss_coefficient * self.initial_capacity_kwh * abs(applied) / (2 * self.capacity_kwh)
+        fade = (
+            self.capacity_loss_coefficient
+            * self.initial_capacity_kwh
+            * abs(applied)
+            / (2 * self.capacity_kwh)
+        )
         self._previous_capacity_kwh = self.capacity_kwh
         self.capacity_kwh = self.capacity_kwh - fade
         return applied

@@ -4,6 +4,7 @@ Hour ``start`` is the uncontrolled first row (as CityLearn's first time step: no
 control runs from ``start + 1``. At the start of hour k the community reports hour k-1
 (``observation(k)``), then applies the energy requested for hour k (``apply(k, request)``).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -14,9 +15,17 @@ from .battery import Battery
 from .dataset import EXOGENOUS_COLUMNS, CommunityData
 
 TIMESERIES_COLUMNS = (
-    "step", "building_id", "non_shiftable_load_kwh", "solar_generation_kwh", "requested_energy_kwh",
-    "battery_energy_kwh", "soc_kwh", "net_consumption_kwh", "net_consumption_no_battery_kwh",
-    "price_per_kwh", "carbon_kg_per_kwh",
+    "step",
+    "building_id",
+    "non_shiftable_load_kwh",
+    "solar_generation_kwh",
+    "requested_energy_kwh",
+    "battery_energy_kwh",
+    "soc_kwh",
+    "net_consumption_kwh",
+    "net_consumption_no_battery_kwh",
+    "price_per_kwh",
+    "carbon_kg_per_kwh",
 )
 
 
@@ -46,26 +55,49 @@ class Observation:
 class Community:
     """Batteries driven through ``hours`` hours of ``data`` from ``start``."""
 
-    def __init__(self, data: CommunityData, start: int = 0, hours: int | None = None, price_horizon: int = 24,
-                 initial_soc_kwh=None, initial_capacity_kwh=None):
+    def __init__(
+        self,
+        data: CommunityData,
+        start: int = 0,
+        hours: int | None = None,
+        price_horizon: int = 24,
+        initial_soc_kwh=None,
+        initial_capacity_kwh=None,
+    ):
         """``initial_soc_kwh`` / ``initial_capacity_kwh`` (per building) resume batteries where a
-        recorded run left them (default: CityLearn's empty, new batteries)."""
+        recorded run left them (default: CityLearn's empty, new batteries).
+        """
         hours = data.n_hours - start if hours is None else int(hours)
         if not 0 <= start < data.n_hours:
             raise ValueError(f"start_step: {start} outside 0..{data.n_hours - 1}")
         if hours < 2 or start + hours > data.n_hours:
-            raise ValueError(f"hours: {hours} must be >= 2 and start_step + hours <= {data.n_hours}")
+            raise ValueError(
+                f"hours: {hours} must be >= 2 and start_step + hours <= {data.n_hours}"
+            )
         self.data = data
         self.start = start
         self.hours = hours
         self.price_horizon = price_horizon
         self.batteries = [
-            Battery(b.capacity_kwh, b.nominal_power_kw, b.efficiency, b.capacity_loss_coefficient, b.loss_coefficient)
+            Battery(
+                b.capacity_kwh,
+                b.nominal_power_kw,
+                b.efficiency,
+                b.capacity_loss_coefficient,
+                b.loss_coefficient,
+            )
             for b in data.batteries
         ]
-        for name, values in (("initial_soc_kwh", initial_soc_kwh), ("initial_capacity_kwh", initial_capacity_kwh)):
-            if values is not None and (np.shape(values) != (len(self.batteries),) or not np.all(np.isfinite(values))):
-                raise ValueError(f"{name}: expected {len(self.batteries)} finite values, got {values}")
+        for name, values in (
+            ("initial_soc_kwh", initial_soc_kwh),
+            ("initial_capacity_kwh", initial_capacity_kwh),
+        ):
+            if values is not None and (
+                np.shape(values) != (len(self.batteries),) or not np.all(np.isfinite(values))
+            ):
+                raise ValueError(
+                    f"{name}: expected {len(self.batteries)} finite values, got {values}"
+                )
         for i, bat in enumerate(self.batteries):
             if initial_capacity_kwh is not None:
                 bat.capacity_kwh = bat._previous_capacity_kwh = float(initial_capacity_kwh[i])
@@ -78,16 +110,13 @@ class Community:
         self.next_step = start  # the hour that apply() expects next
 
     @property
-    def first_control_step(self) -> int:
-        return self.start + 1
-
-    @property
     def end(self) -> int:
         """One past the last simulated hour."""
         return self.start + self.hours
 
     @property
     def n_buildings(self) -> int:
+        """The number of buildings."""
         return len(self.data.building_ids)
 
     def _window(self, series: np.ndarray, step: int) -> np.ndarray:
@@ -95,6 +124,7 @@ class Community:
         return series[np.arange(step, step + self.price_horizon) % series.shape[0]]
 
     def observation(self, step: int) -> Observation:
+        """What the community reports at the start of hour ``step``: hour step-1 and prices on."""
         if not self.start < step <= self.end:
             raise ValueError(f"step: {step} outside {self.start + 1}..{self.end}")
         i = step - 1 - self.start
@@ -122,12 +152,17 @@ class Community:
         )
 
     def apply(self, step: int, request_kwh: np.ndarray) -> np.ndarray:
-        """Apply hour ``step``'s requested energies (the first hour applies none); return what was applied."""
+        """Apply hour ``step``'s requested energies (the first hour applies none).
+
+        Returns what was applied.
+        """
         if step != self.next_step:
             raise ValueError(f"step: expected {self.next_step}, got {step}")
         request = np.asarray(request_kwh, dtype=float)
         if request.shape != (self.n_buildings,):
-            raise ValueError(f"request_kwh: expected {self.n_buildings} values, got shape {request.shape}")
+            raise ValueError(
+                f"request_kwh: expected {self.n_buildings} values, got shape {request.shape}"
+            )
         if not np.all(np.isfinite(request)):
             raise ValueError("request_kwh: non-finite value")
         i = step - self.start
@@ -142,10 +177,14 @@ class Community:
 
     @property
     def finished(self) -> bool:
+        """Whether every hour of the run has been applied."""
         return self.next_step == self.end
 
     def timeseries(self):
-        """The run's record as a long DataFrame, one row per hour and building (DESIGN.md section 6)."""
+        """The run's record as a long DataFrame, one row per hour and building.
+
+        See docs/design.md section 6.
+        """
         import pandas as pd
 
         d = self.data

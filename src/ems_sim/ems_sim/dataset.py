@@ -1,10 +1,11 @@
 """The CityLearn 2022 challenge data, read from the ``citylearn`` 1.8.0 wheel.
 
-This is the only module of the project that reads CityLearn files (DESIGN.md section 2). It turns a
-phase folder into plain arrays: per-building loads and PV generation in kWh, the tariff, carbon
-intensity, weather (with its 6/12/24 h "predictions") and calendar columns, and the battery
+This is the only module of the project that reads CityLearn files (docs/design.md section 2). It
+turns a phase folder into plain arrays: per-building loads and PV generation in kWh, the tariff,
+carbon intensity, weather (with its 6/12/24 h "predictions") and calendar columns, and the battery
 attributes of each building's schema entry.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -45,6 +46,8 @@ class DatasetError(ValueError):
 
 @dataclasses.dataclass(frozen=True)
 class BatterySpec:
+    """One building's battery attributes, as its schema entry gives them."""
+
     capacity_kwh: float
     nominal_power_kw: float
     efficiency: float
@@ -67,6 +70,7 @@ class CommunityData:
 
     @property
     def n_hours(self) -> int:
+        """The number of hours of data."""
         return self.price_per_kwh.shape[0]
 
     @property
@@ -75,6 +79,7 @@ class CommunityData:
         return self.non_shiftable_load_kwh - self.solar_generation_kwh
 
     def select(self, building_ids: Sequence[str]) -> "CommunityData":
+        """The same data for only ``building_ids``, in that order."""
         idx = [self.building_ids.index(b) for b in building_ids]
         return dataclasses.replace(
             self,
@@ -94,13 +99,17 @@ def building_name(building: str | int) -> str:
 def _phase_folder(phase: str, root=None):
     phase = str(phase).strip()
     if phase not in PHASES:
-        raise DatasetError(f"phase: unknown CityLearn 2022 phase {phase!r}; choose one of {', '.join(PHASES)}")
+        raise DatasetError(
+            f"phase: unknown CityLearn 2022 phase {phase!r}; choose one of {', '.join(PHASES)}"
+        )
     if root is not None:
         return pathlib.Path(root) / f"citylearn_challenge_2022_phase_{phase}"
     try:
         root = importlib.resources.files("citylearn") / "data"
     except ModuleNotFoundError as exc:  # pragma: no cover - set-up error
-        raise DatasetError("citylearn 1.8.0 is not installed (scripts/setup.sh installs it)") from exc
+        raise DatasetError(
+            "citylearn 1.8.0 is not installed (scripts/setup.sh installs it)"
+        ) from exc
     return root / f"citylearn_challenge_2022_phase_{phase}"
 
 
@@ -109,7 +118,11 @@ def _read_schema(folder) -> dict:
         schema = json.loads((folder / "schema.json").read_text())
     except FileNotFoundError:
         raise DatasetError(f"schema.json: no such file in {folder}") from None
-    except (OSError, UnicodeDecodeError, ValueError) as exc:  # json.JSONDecodeError is a ValueError
+    except (
+        OSError,
+        UnicodeDecodeError,
+        ValueError,
+    ) as exc:  # json.JSONDecodeError is a ValueError
         raise DatasetError(f"schema.json: cannot read it as JSON ({exc})") from None
     if not isinstance(schema, dict) or not isinstance(schema.get("buildings"), dict):
         raise DatasetError("schema.json: needs a 'buildings' mapping")
@@ -123,14 +136,20 @@ def _read_csv(folder, file) -> pd.DataFrame:
         frame = pd.read_csv(folder / file)
     except FileNotFoundError:
         raise DatasetError(f"{file}: no such file in {folder}") from None
-    except (OSError, UnicodeDecodeError, ValueError) as exc:  # pandas' parser and empty-data errors are ValueErrors
+    except (
+        OSError,
+        UnicodeDecodeError,
+        ValueError,
+    ) as exc:  # pandas' parser and empty-data errors are ValueErrors
         raise DatasetError(f"{file}: cannot read it as CSV ({exc})") from None
     if frame.empty:
         raise DatasetError(f"{file}: no rows")
     return frame
 
 
-def _column(frame: pd.DataFrame, file: str, column: str, minimum: float | None = None) -> np.ndarray:
+def _column(
+    frame: pd.DataFrame, file: str, column: str, minimum: float | None = None
+) -> np.ndarray:
     """One numeric column, every value checked."""
     if column not in frame.columns:
         raise DatasetError(f"{file}: column {column!r} is missing")
@@ -138,11 +157,16 @@ def _column(frame: pd.DataFrame, file: str, column: str, minimum: float | None =
     bad = ~np.isfinite(values)
     if bad.any():
         row = int(np.flatnonzero(bad)[0])
-        raise DatasetError(f"{file}: column {column!r}, row {row + 1}: {frame[column].iloc[row]!r} is not a finite number")
+        raise DatasetError(
+            f"{file}: column {column!r}, row {row + 1}: {frame[column].iloc[row]!r} "
+            "is not a finite number"
+        )
     if minimum is not None and np.any(values < minimum):
         row = int(np.flatnonzero(values < minimum)[0])
-        raise DatasetError(f"{file}: column {column!r}, row {row + 1}: {values[row]!r} is below {minimum:g} "
-                           f"(wrong units or sign?)")
+        raise DatasetError(
+            f"{file}: column {column!r}, row {row + 1}: {values[row]!r} is below {minimum:g} "
+            f"(wrong units or sign?)"
+        )
     return values
 
 
@@ -153,9 +177,15 @@ def _battery(name: str, entry: dict) -> BatterySpec:
     if not isinstance(attrs, dict):
         raise DatasetError(f"{where}: missing (every building needs its battery)")
     values = {}
-    # attribute, default (None: required), and whether the value must be > 0 (else >= 0); efficiency <= 1 too
-    for key, default, positive in (("capacity", None, True), ("nominal_power", None, True), ("efficiency", 0.9, True),
-                                   ("capacity_loss_coefficient", 1e-5, False), ("loss_coefficient", 0.0, False)):
+    # attribute, default (None: required), and whether the value must be > 0 (else >= 0);
+    # efficiency <= 1 too
+    for key, default, positive in (
+        ("capacity", None, True),
+        ("nominal_power", None, True),
+        ("efficiency", 0.9, True),
+        ("capacity_loss_coefficient", 1e-5, False),
+        ("loss_coefficient", 0.0, False),
+    ):
         if key not in attrs and default is None:
             raise DatasetError(f"{where}.{key}: missing")
         raw = attrs.get(key, default)
@@ -163,13 +193,21 @@ def _battery(name: str, entry: dict) -> BatterySpec:
             value = float(raw)
         except (TypeError, ValueError):
             raise DatasetError(f"{where}.{key}: {raw!r} is not a number") from None
-        if not np.isfinite(value) or (value <= 0 if positive else value < 0) or (key == "efficiency" and value > 1):
+        if (
+            not np.isfinite(value)
+            or (value <= 0 if positive else value < 0)
+            or (key == "efficiency" and value > 1)
+        ):
             bound = "in (0, 1]" if key == "efficiency" else "> 0" if positive else ">= 0"
             raise DatasetError(f"{where}.{key}: {raw!r} must be finite and {bound}")
         values[key] = value
-    return BatterySpec(capacity_kwh=values["capacity"], nominal_power_kw=values["nominal_power"],
-                       efficiency=values["efficiency"], capacity_loss_coefficient=values["capacity_loss_coefficient"],
-                       loss_coefficient=values["loss_coefficient"])
+    return BatterySpec(
+        capacity_kwh=values["capacity"],
+        nominal_power_kw=values["nominal_power"],
+        efficiency=values["efficiency"],
+        capacity_loss_coefficient=values["capacity_loss_coefficient"],
+        loss_coefficient=values["loss_coefficient"],
+    )
 
 
 LOAD_COLUMN, SOLAR_COLUMN = "Equipment Electric Power [kWh]", "Solar Generation [W/kW]"
@@ -196,18 +234,25 @@ CSV_WEATHER_COLUMNS = (
 SIM_CALENDAR_COLUMNS = ("Month", "Hour", "Day Type", "Daylight Savings Status")
 
 
-def load_phase(phase: str | int = "3", buildings: Sequence[str | int] | None = None, root=None) -> CommunityData:
-    """Load a CityLearn 2022 phase; ``buildings`` selects ids of that phase (default: all included).
+def load_phase(
+    phase: str | int = "3", buildings: Sequence[str | int] | None = None, root=None
+) -> CommunityData:
+    """Load a CityLearn 2022 phase.
 
-    ``root``: a folder holding ``citylearn_challenge_2022_phase_{phase}`` (default: the citylearn
-    package's data). A file, column or value that cannot be used raises DatasetError naming it:
-    missing files or columns, non-numeric or empty cells, negative loads, PV generation, tariff or
-    carbon intensity, files of different lengths (a gap), or a missing battery attribute.
+    ``buildings`` selects ids of that phase (default: all included). ``root``: a folder holding
+    ``citylearn_challenge_2022_phase_{phase}`` (default: the citylearn package's data). A file,
+    column or value that cannot be used raises DatasetError naming it: missing files or columns,
+    non-numeric or empty cells, negative loads, PV generation, tariff or carbon intensity, files of
+    different lengths (a gap), or a missing battery attribute.
     """
     phase = str(phase)
     folder = _phase_folder(phase, root)
     schema = _read_schema(folder)
-    entries = {name: b for name, b in schema["buildings"].items() if isinstance(b, dict) and b.get("include", True)}
+    entries = {
+        name: b
+        for name, b in schema["buildings"].items()
+        if isinstance(b, dict) and b.get("include", True)
+    }
     names = list(entries) if buildings is None else [building_name(b) for b in buildings]
     unknown = [n for n in names if n not in entries]
     if unknown:
@@ -226,12 +271,25 @@ def load_phase(phase: str | int = "3", buildings: Sequence[str | int] | None = N
     weather = _read_csv(folder, files["weather"])
     for c in CSV_WEATHER_COLUMNS:
         _column(weather, files["weather"], c)
-    weather_values = weather[list(CSV_WEATHER_COLUMNS)].to_numpy(float)  # (the frame's memory layout, as always)
-    price = _column(_read_csv(folder, files["pricing"]), files["pricing"], PRICE_COLUMN, minimum=0.0)
-    carbon = _column(_read_csv(folder, files["carbon_intensity"]), files["carbon_intensity"], CARBON_COLUMN, minimum=0.0)
+    weather_values = weather[list(CSV_WEATHER_COLUMNS)].to_numpy(
+        float
+    )  # (the frame's memory layout, as always)
+    price = _column(
+        _read_csv(folder, files["pricing"]), files["pricing"], PRICE_COLUMN, minimum=0.0
+    )
+    carbon = _column(
+        _read_csv(folder, files["carbon_intensity"]),
+        files["carbon_intensity"],
+        CARBON_COLUMN,
+        minimum=0.0,
+    )
 
     loads, solar, batteries, calendar = [], [], [], None
-    lengths = {files["weather"]: len(weather_values), files["pricing"]: len(price), files["carbon_intensity"]: len(carbon)}
+    lengths = {
+        files["weather"]: len(weather_values),
+        files["pricing"]: len(price),
+        files["carbon_intensity"]: len(carbon),
+    }
     for name in names:
         entry = entries[name]
         file = entry.get("energy_simulation")
@@ -241,20 +299,30 @@ def load_phase(phase: str | int = "3", buildings: Sequence[str | int] | None = N
         try:
             pv_kw = float(entry["pv"]["attributes"]["nominal_power"]) if entry.get("pv") else 0.0
         except (KeyError, TypeError, ValueError):
-            raise DatasetError(f"schema.json: {name}.pv.attributes.nominal_power is missing or not a number") from None
+            raise DatasetError(
+                f"schema.json: {name}.pv.attributes.nominal_power is missing or not a number"
+            ) from None
         if not np.isfinite(pv_kw) or pv_kw < 0:
-            raise DatasetError(f"schema.json: {name}.pv.attributes.nominal_power: {pv_kw} must be >= 0")
-        # CityLearn's PV.get_generation: nominal power [kW] * inverter AC power per kW [W/kW] / 1000.
+            raise DatasetError(
+                f"schema.json: {name}.pv.attributes.nominal_power: {pv_kw} must be >= 0"
+            )
+        # CityLearn's PV.get_generation: nominal power [kW] * inverter AC power per kW [W/kW]
+        # / 1000.
         solar.append(pv_kw * _column(sim, file, SOLAR_COLUMN, minimum=0.0) / 1000.0)
         batteries.append(_battery(name, entry))
         if calendar is None:
             for c in SIM_CALENDAR_COLUMNS:
                 _column(sim, file, c)
             calendar = sim[list(SIM_CALENDAR_COLUMNS)].to_numpy(float)
-    if len(set(lengths.values())) > 1:  # a gap: rows missing from one file would shift every later hour
+    if (
+        len(set(lengths.values())) > 1
+    ):  # a gap: rows missing from one file would shift every later hour
         expected = max(lengths.values())
         short = ", ".join(f"{f} ({n})" for f, n in lengths.items() if n != expected)
-        raise DatasetError(f"{short}: fewer rows than the other files ({expected}): every file needs the same hours")
+        raise DatasetError(
+            f"{short}: fewer rows than the other files ({expected}): "
+            "every file needs the same hours"
+        )
 
     exogenous = np.column_stack([weather_values, calendar])
     data = CommunityData(
@@ -267,7 +335,13 @@ def load_phase(phase: str | int = "3", buildings: Sequence[str | int] | None = N
         exogenous=exogenous,
         batteries=tuple(batteries),
     )
-    for field in ("non_shiftable_load_kwh", "solar_generation_kwh", "price_per_kwh", "carbon_kg_per_kwh", "exogenous"):
+    for field in (
+        "non_shiftable_load_kwh",
+        "solar_generation_kwh",
+        "price_per_kwh",
+        "carbon_kg_per_kwh",
+        "exogenous",
+    ):
         if not np.all(np.isfinite(getattr(data, field))):
             raise DatasetError(f"{field}: phase {phase} data has non-finite values")
     return data

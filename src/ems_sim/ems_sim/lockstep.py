@@ -1,22 +1,43 @@
 """What the clock owners (the community node, the bag player) share: a condition to wait on for
-the graph's answers, a stop request from SIGTERM/SIGINT, and a main() that spins the executor in
-a thread while the node's own loop runs the hours."""
+the graph's answers, subscriber counts from matched events, and a stop request from SIGTERM/SIGINT
+(``ems_core.node.run_clock_owner`` runs them).
+"""
+
 from __future__ import annotations
 
-import signal
 import threading
 import time
 
-import rclpy
-from rclpy.executors import SingleThreadedExecutor
+from ems_core.contract import publisher
 
 
 class LockStep:
+    """Mixin for a clock-owning node: waiting on the graph, subscriber counts, stop requests."""
+
     def init_lockstep(self) -> None:
+        """Set up the condition, the matched counts and the stop flag (call in __init__)."""
         self.cv = threading.Condition()
         self.stop_requested = False
+        self.matched: dict[str, int] = {}
+
+    def counted_publisher(self, name: str):
+        """A publisher of topic ``name`` whose matched subscribers are counted (matched events)."""
+        from rclpy.event_handler import PublisherEventCallbacks
+
+        def on_matched(status) -> None:
+            with self.cv:
+                self.matched[name] = status.current_count
+                self.cv.notify_all()
+
+        return publisher(self, name, event_callbacks=PublisherEventCallbacks(matched=on_matched))
+
+    def wait_for_subscribers(self, name: str, want: int, timeout_s: float) -> int:
+        """Wait until ``want`` subscribers of ``name`` matched (or the timeout); the count."""
+        self.wait_for(lambda: self.matched.get(name, 0) >= want, timeout_s)
+        return self.matched.get(name, 0)
 
     def request_stop(self, *_) -> None:
+        """Ask the loop to stop and wake any wait (a signal handler)."""
         self.stop_requested = True
         with self.cv:
             self.cv.notify_all()
@@ -34,34 +55,9 @@ class LockStep:
 
 
 def pace(hour_started: float, rate: float) -> None:
-    """Hold an hour until 1/rate s of wall time have passed since it started (rate 0: no pacing)."""
+    """Hold an hour until 1/rate s of wall time have passed since it started.
+
+    Rate 0: no pacing.
+    """
     if rate > 0:
         time.sleep(max(0.0, 1.0 / rate - (time.monotonic() - hour_started)))
-
-
-def run_clock_owner(node_class, args=None) -> None:
-    """init, spin callbacks in a thread, run the node's hours, finish (close its bag), shut down."""
-    rclpy.init(args=args)
-    node = node_class()
-    executor = SingleThreadedExecutor()
-    executor.add_node(node)
-    spinning = threading.Event()
-    spinning.set()
-
-    def spin():
-        while spinning.is_set() and rclpy.ok():
-            executor.spin_once(timeout_sec=0.05)
-
-    spinner = threading.Thread(target=spin, daemon=True)
-    spinner.start()
-    signal.signal(signal.SIGTERM, node.request_stop)
-    signal.signal(signal.SIGINT, node.request_stop)
-    try:
-        node.run()
-    finally:
-        spinning.clear()
-        spinner.join()
-        node.finish()
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown()

@@ -1,0 +1,92 @@
+"""The ROS contract: every EMS topic's name, message type and QoS (docs/design.md section 3).
+
+Names here are the topics' *bag names* ("/ems/plan"): what bags, readers and the live view call
+them. Nodes create their endpoints under the *relative* name ("ems/plan"), so a node started in
+namespace /site_a talks on /site_a/ems/plan and two sites share one DDS domain without crosstalk;
+``/clock`` is remapped into the namespace the same way (``graph.py`` passes ``-r /clock:=clock``).
+
+QoS: reliable, keep-last ``depth`` (100) for every writer and for readers that need every message
+(the metrics node, bag recorders), so a reader that lags the lock-step loses nothing. The forecast
+and the plan are also *latest values*: their writers are transient-local, and the readers that act
+on them (the optimiser, the community, the gateway) subscribe with ``latest_qos()``, depth 1, so a
+node that (re)joins gets the current one at once and never a backlog of stale ones.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+
+@dataclasses.dataclass(frozen=True)
+class Topic:
+    """One EMS topic."""
+
+    name: str  # the bag name, absolute and namespace-free: "/ems/plan"
+    msg_type: str  # "ems_msgs/msg/BatteryPlan"
+    latched: bool  # transient-local: a (re)joining reader gets the newest at once
+    depth: int = 100
+
+    @property
+    def relative(self) -> str:
+        """The name a node creates its endpoint under (resolved in the node's namespace)."""
+        return self.name.lstrip("/")
+
+    def qos(self):
+        """The rclpy QoS profile every publisher and subscriber of this topic uses."""
+        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+        durability = (
+            DurabilityPolicy.TRANSIENT_LOCAL if self.latched else DurabilityPolicy.VOLATILE
+        )
+        return QoSProfile(
+            depth=self.depth, reliability=ReliabilityPolicy.RELIABLE, durability=durability
+        )
+
+    def latest_qos(self):
+        """The QoS of a reader that acts on the newest value only (depth 1)."""
+        if not self.latched:
+            raise ValueError(f"{self.name}: a stream, not a latest value")
+        qos = self.qos()
+        qos.depth = 1
+        return qos
+
+    def msg_class(self):
+        """The rclpy message class."""
+        import importlib
+
+        package, _, name = self.msg_type.split("/")
+        return getattr(importlib.import_module(f"{package}.msg"), name)
+
+
+CLOCK = Topic("/clock", "rosgraph_msgs/msg/Clock", False, 10)
+OBSERVATION = Topic("/ems/observation", "ems_msgs/msg/CommunityObservation", False)
+FORECAST = Topic("/ems/forecast", "ems_msgs/msg/ScenarioForecast", True)
+PLAN = Topic("/ems/plan", "ems_msgs/msg/BatteryPlan", True)
+METRICS = Topic("/ems/metrics", "ems_msgs/msg/MetricsReport", False)
+GATEWAY_EVENT = Topic("/ems/gateway/event", "ems_msgs/msg/GatewayEvent", False)
+
+TOPICS = {t.name: t for t in (CLOCK, OBSERVATION, FORECAST, PLAN, METRICS, GATEWAY_EVENT)}
+SIM_TOPICS = (CLOCK.name, OBSERVATION.name, FORECAST.name, PLAN.name, METRICS.name)
+
+
+def topic(name: str) -> Topic:
+    """The topic of a bag name, or ValueError naming the known ones."""
+    try:
+        return TOPICS[name]
+    except KeyError:
+        raise ValueError(f"topic: unknown {name!r}; known: {', '.join(TOPICS)}") from None
+
+
+def publisher(node, name: str, **kwargs):
+    """A publisher of the topic ``name`` on ``node``, under its relative name and QoS."""
+    t = topic(name)
+    return node.create_publisher(t.msg_class(), t.relative, t.qos(), **kwargs)
+
+
+def subscription(node, name: str, callback, raw: bool = False, latest: bool = False, **kwargs):
+    """A subscription to the topic ``name`` on ``node``, under its relative name and QoS;
+    ``latest``: the newest value only (a latched topic's acting reader).
+    """
+    t = topic(name)
+    qos = t.latest_qos() if latest else t.qos()
+    return node.create_subscription(t.msg_class(), t.relative, callback, qos, raw=raw, **kwargs)
