@@ -240,6 +240,21 @@ def test_a_solver_past_its_time_budget_is_not_applied(tmp_path):
     assert "over time budget" in (out / "logs" / "optimizer_node.log").read_text()
 
 
+@pytest.mark.parametrize("budget, fallbacks", [(1e-7, 11), (0.0, 0)])
+def test_the_solve_budget_holds_in_process_too(budget, fallbacks):
+    """Sweeps run in process: the budget is the planner's, so it acts there as in the graph."""
+    from ems_bringup.config import load_config
+    from ems_bringup.inproc import run_inproc
+    from ems_bringup.outputs import fallback_hours, fallback_reasons
+
+    cfg = load_config(
+        None, {"forecast": "perfect", "start_step": 300, "hours": 12, "solve_budget_s": budget}
+    )
+    ts = run_inproc(cfg, progress=False)["timeseries"]
+    assert fallback_hours(ts) == fallbacks
+    assert all("over time budget" in reason for reason in fallback_reasons(ts))
+
+
 def test_community_killed_and_resumed_from_its_bag(tmp_path, undisturbed):
     """The community (clock owner and bag writer) is killed: `ems run` repairs its bag, starts a
     new community at the last recorded hour with the recorded SOC (recording to bag_1), and the run

@@ -65,6 +65,18 @@ PLAN = Topic("/ems/plan", "ems_msgs/msg/BatteryPlan", True)
 METRICS = Topic("/ems/metrics", "ems_msgs/msg/MetricsReport", False)
 GATEWAY_EVENT = Topic("/ems/gateway/event", "ems_msgs/msg/GatewayEvent", False)
 
+# CommunityObservation's measured per-building fields of hour k-1 and state at k, [B] each: what
+# the community and the gateway both fill from their own sources.
+MEASURED_FIELDS = (
+    "non_shiftable_load_kwh",
+    "solar_generation_kwh",
+    "battery_energy_kwh",
+    "net_consumption_kwh",
+    "soc_kwh",
+    "capacity_kwh",
+    "nominal_power_kw",
+)
+
 TOPICS = {t.name: t for t in (CLOCK, OBSERVATION, FORECAST, PLAN, METRICS, GATEWAY_EVENT)}
 SIM_TOPICS = (CLOCK.name, OBSERVATION.name, FORECAST.name, PLAN.name, METRICS.name)
 

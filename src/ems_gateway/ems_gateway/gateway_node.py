@@ -501,15 +501,7 @@ class GatewayNode(LifecycleNode):
         m.stamp.sec, m.stamp.nanosec = divmod(time.time_ns(), 1_000_000_000)
         m.step = step
         m.building_ids = list(self.ids)
-        for field in (
-            "non_shiftable_load_kwh",
-            "solar_generation_kwh",
-            "battery_energy_kwh",
-            "net_consumption_kwh",
-            "soc_kwh",
-            "capacity_kwh",
-            "nominal_power_kw",
-        ):
+        for field in contract.MEASURED_FIELDS:
             setattr(m, field, [float(getattr(h, field)) for h in hours])
         m.efficiency = [b.efficiency for b in self.buildings]
         sd = self.site_data

@@ -17,7 +17,16 @@ from rclpy.serialization import deserialize_message, serialize_message
 from rosgraph_msgs.msg import Clock
 
 from ems_core import settings
-from ems_core.contract import CLOCK, FORECAST, METRICS, OBSERVATION, PLAN, publisher, subscription
+from ems_core.contract import (
+    CLOCK,
+    FORECAST,
+    MEASURED_FIELDS,
+    METRICS,
+    OBSERVATION,
+    PLAN,
+    publisher,
+    subscription,
+)
 from ems_core.node import run_clock_owner
 from ems_core.schedule import ReplanSchedule
 from ems_core.status import REJECTED_PLAN, Applied
@@ -40,13 +49,7 @@ def observation_msg(obs, stamp_ns: int) -> CommunityObservation:
     m.step = obs.step
     m.building_ids = list(obs.building_ids)
     for field in (
-        "non_shiftable_load_kwh",
-        "solar_generation_kwh",
-        "battery_energy_kwh",
-        "net_consumption_kwh",
-        "soc_kwh",
-        "capacity_kwh",
-        "nominal_power_kw",
+        *MEASURED_FIELDS,
         "efficiency",
         "price_per_kwh",
         "carbon_kg_per_kwh",
