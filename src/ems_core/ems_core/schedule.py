@@ -30,7 +30,3 @@ class ReplanSchedule:
     def is_replan(self, step: int) -> bool:
         """Whether hour ``step`` starts a new commitment."""
         return step >= self.first_step and (step - self.first_step) % self.v_o == 0
-
-    def replan_steps(self, start: int, end: int) -> list[int]:
-        """The re-plan hours in ``start .. end - 1``."""
-        return [k for k in range(start, end) if self.is_replan(k)]
