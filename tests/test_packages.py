@@ -36,6 +36,9 @@ PYTHON = {  # import name -> rosdep key
     "pymodbus": "python3-pymodbus",
     "foxglove": "python3-foxglove-sdk-pip",
     "websocket": "python3-websocket",
+    "requests": "python3-requests",
+    "entsoe": "python3-entsoe-py-pip",
+    "pyarrow": "python3-pyarrow",
     "setuptools": None,
 }
 PACKAGES = sorted(

@@ -10,6 +10,7 @@
   <exec_depend>ems_msgs</exec_depend>
   <exec_depend>ems_sim</exec_depend>
   <exec_depend>ems_core</exec_depend>
+  <exec_depend>ems_site</exec_depend>
   <exec_depend>python3-lightgbm-pip</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-tqdm</exec_depend>

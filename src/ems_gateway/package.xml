@@ -14,6 +14,7 @@
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>ament_index_python</exec_depend>
   <exec_depend>ems_core</exec_depend>
+  <exec_depend>ems_site</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <export>
     <build_type>ament_python</build_type>

@@ -2,7 +2,9 @@
 # The same file serves `ems run --config` and every node's --params-file.
 /**:
   ros__parameters:
-    # CityLearn 2022 phase: 1, 2, 3 or all
+    # site folder (docs/site-format.md); empty: the CityLearn phase
+    site: ""
+    # CityLearn 2022 phase: 1, 2, 3 or all (when site is empty)
     phase: "3"
     # comma-separated building ids, e.g. 11,12; empty: all of the phase
     buildings: ""

@@ -70,6 +70,9 @@ def _read(path: pathlib.Path, read, columns: tuple[str, ...] = ()):
 
 def _run(args) -> int:
     _output_dir(args.out)
+    if args.site:
+        _input_dir(args.site)
+        args.set = [*args.set, f"site={args.site}"]
     cfg = load_config(args.config, args.set)
     if args.mode == "graph":  # a bad namespace stops before anything is written
         from .graph import GraphError, namespace_args
@@ -530,6 +533,7 @@ def main(argv=None) -> int:
         "--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key"
     )
     run.add_argument("--mode", choices=("graph", "inproc"), default="graph")
+    run.add_argument("--site", help="a site folder (docs/site-format.md); same as --set site=")
     run.add_argument("--out", required=True)
     run.add_argument("--quiet", action="store_true", help="no progress bars")
     run.add_argument(
@@ -654,21 +658,89 @@ def main(argv=None) -> int:
         "--trees", type=int, help="LightGBM trees per lead (default: the model's, 600)"
     )
     train.set_defaults(func=_train)
+    _site_parser(sub)
     args = parser.parse_args(argv)
     from ems_sim.bag import BagError
+    from ems_site.data import SiteError
 
     try:
         return args.func(args)
     except ConfigError as exc:
         print(f"ems: config error: {_one_line(exc)}", file=sys.stderr)
         return 2
-    except (CliError, BagError) as exc:
+    except (CliError, BagError, SiteError) as exc:
         print(f"ems: {args.verb}: {_one_line(exc)}", file=sys.stderr)
         return 2
     except OSError as exc:  # a path no check foresaw: still one line, no traceback
         why = _one_line(exc.strerror or exc)
         print(f"ems: {args.verb}: {exc.filename or '-'}: {why}", file=sys.stderr)
         return 2
+
+
+def _site_parser(sub) -> None:
+    site = sub.add_parser("site", help="site folders: import a CityLearn dataset, check a site")
+    verbs = site.add_subparsers(dest="site_verb", required=True)
+    imp = verbs.add_parser(
+        "import-citylearn", help="write a site folder from a CityLearn dataset folder"
+    )
+    imp.add_argument("dir", help="a CityLearn dataset folder (schema.json and its CSVs)")
+    imp.add_argument("--out", required=True, help="the site folder to write (new or empty)")
+    imp.add_argument("--name", help="the site's name (default: the dataset folder's)")
+    imp.add_argument("--buildings", help="comma-separated building ids (default: all included)")
+    imp.add_argument(
+        "--start", help="the first row's start, ISO 8601 (default: inferred from the calendar)"
+    )
+    imp.add_argument("--time-zone", default="UTC", help="IANA zone of the files' clock")
+    imp.add_argument(
+        "--price-per-kwh", type=float, help="flat import price where there is no pricing file"
+    )
+    imp.add_argument(
+        "--carbon-kg-per-kwh", type=float, help="flat carbon intensity where there is no file"
+    )
+    imp.set_defaults(func=_site_import)
+    chk = verbs.add_parser("check", help="validate a site and print its summary")
+    chk.add_argument("dir", help="a site folder")
+    chk.add_argument("--json", action="store_true", help="the summary as JSON")
+    chk.set_defaults(func=_site_check)
+
+
+def _site_import(args) -> int:
+    from ems_site.citylearn import read_dataset, write_site
+    from ems_site.source import building_list
+
+    folder = _input_dir(args.dir)
+    out = _output_dir(args.out)
+    if out.exists() and any(out.iterdir()):
+        raise CliError(f"{out}: exists and is not empty")
+    site = read_dataset(
+        folder,
+        name=args.name,
+        buildings=building_list(args.buildings),
+        start=args.start,
+        time_zone=args.time_zone,
+        price_per_kwh=args.price_per_kwh,
+        carbon_kg_per_kwh=args.carbon_kg_per_kwh,
+    )
+    site.assemble()  # the site loads before anything is written
+    write_site(site, out)
+    print(
+        f"ems: site: wrote {out} ({len(site.spec.buildings)} buildings); check it with "
+        f"`ems site check {out}`"
+    )
+    return 0
+
+
+def _site_check(args) -> int:
+    import dataclasses
+
+    from ems_site.check import check
+
+    summary = check(_input_dir(args.dir))
+    if args.json:
+        print(json.dumps(dataclasses.asdict(summary), indent=1))
+    else:
+        print("\n".join(summary.lines()))
+    return 0
 
 
 def _one_line(exc) -> str:

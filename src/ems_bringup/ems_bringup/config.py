@@ -83,7 +83,8 @@ def split_setting(item: str) -> tuple[str, str]:
 
 def validate(cfg: dict) -> None:
     """Check every key's type and range, then the keys against each other and against the data."""
-    from ems_sim.dataset import DatasetError, load_phase
+    from ems_site.data import SiteError
+    from ems_site.source import of_params
 
     try:  # each key's own type and range
         settings.checked(cfg)
@@ -111,8 +112,8 @@ def validate(cfg: dict) -> None:
     if cfg["v_o"] > cfg["horizon"]:  # a plan commits to v_o of its H hours
         raise ConfigError(f"v_o: {cfg['v_o']} must be <= horizon ({cfg['horizon']})")
     try:
-        data = load_phase(cfg["phase"], buildings_of(cfg))
-    except DatasetError as exc:
+        data = of_params(cfg)
+    except SiteError as exc:
         raise ConfigError(str(exc)) from None
     if (
         cfg["start_step"] < 0
@@ -127,4 +128,6 @@ def validate(cfg: dict) -> None:
 
 def buildings_of(cfg: dict) -> list[str] | None:
     """The ``buildings`` setting as a list of building ids, or None for every building."""
-    return [b.strip() for b in str(cfg["buildings"]).split(",") if b.strip()] or None
+    from ems_site.source import building_list
+
+    return building_list(cfg["buildings"])

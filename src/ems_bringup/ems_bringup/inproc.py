@@ -18,16 +18,15 @@ from ems_metrics.service import MetricsService
 from ems_optimizer.factory import make_planner
 from ems_optimizer.planner import EffectiveForecast, PlanningState
 from ems_sim.community import Community
-from ems_sim.dataset import load_phase
 from ems_sim.loop import ControlLoop
+from ems_site.source import of_params
 
-from .config import buildings_of
 from .report import is_fan_origin
 
 
 def run_inproc(cfg: dict, progress: bool = True) -> dict:
     """Run ``cfg``'s closed loop in this process: its timeseries, metrics, plans and timings."""
-    data = load_phase(cfg["phase"], buildings_of(cfg))
+    data = of_params(cfg)
     com = Community(data, cfg["start_step"], cfg["hours"], price_horizon=cfg["horizon"])
     forecasts = make_forecast_service(cfg)
     planner = make_planner(cfg, com.n_buildings)

@@ -46,7 +46,8 @@ def setting(
 class RunSettings:
     """Which data and which hours a run simulates."""
 
-    phase: str = setting("3", "CityLearn 2022 phase: 1, 2, 3 or all")
+    site: str = setting("", "site folder (docs/site-format.md); empty: the CityLearn phase")
+    phase: str = setting("3", "CityLearn 2022 phase: 1, 2, 3 or all (when site is empty)")
     buildings: str = setting(
         "", "comma-separated building ids, e.g. 11,12; empty: all of the phase"
     )

@@ -67,12 +67,11 @@ def make_forecast_service(params: dict, progress: bool = True):
     n_leads = horizon + v_f - 1
     blend = float(params.get("revision_blend", 0.0))
     if not uses_model(params):
-        from ems_sim.dataset import load_phase
+        from ems_site.source import of_params
 
         from .online import PerfectForecaster
 
-        buildings = [b for b in str(params.get("buildings", "")).split(",") if b.strip()] or None
-        data = load_phase(str(params.get("phase", "3")), buildings)
+        data = of_params(params)
         oracle = PerfectForecaster(data.uncontrollable_net_load_kwh)
         if mode == "perfect":
             return ForecastService(oracle, v_f, horizon, first_step, "perfect")

@@ -10,7 +10,18 @@ origin (``row = k + offset``, ``offset <= -1``) and refuses anything else. Weath
 target hour comes from the 6/12/24 h prediction columns of rows already published (the shortest
 prediction that reaches the target, as a real forecaster would prefer the freshest forecast).
 
-The target of lead ``h`` (1-based) at origin ``k`` is hour ``t = k + h - 1``.
+The target of lead ``h`` (1-based) at origin ``k`` is step ``t = k + h - 1``.
+
+Control steps: one row is one step of ``60 / steps_per_hour`` minutes (``steps_per_hour`` = 1, 2,
+4, ...; 1 = hourly, the CityLearn data). Every feature keeps its meaning in *hours*, so the feature
+columns (names and count) are the same at every step: the lags ``net_lag_j`` are the mean net load
+of the j-th hour back (its ``steps_per_hour`` steps), the 24 h / 168 h statistics read a day / a
+week of steps, "same hour" is the same time of day (the same step) 1, 2 or 7 days back, the
+weather of a target ``h`` steps ahead is ``h / steps_per_hour`` hours ahead, the irradiance
+before / after the target an hour before / after it, and the calendar ``hour`` column holds the
+fractional local hour + 1 (``1 .. 24 + (steps_per_hour - 1) / steps_per_hour``). kWh features are
+per step. At ``steps_per_hour = 1`` every value is computed exactly as before the parameter
+existed (the same operations in the same order).
 """
 
 from __future__ import annotations
@@ -20,10 +31,14 @@ import math
 import numpy as np
 
 WINDOW = 168
-"""Rows of history one forecast reads (the same hour a week before the target, 7-day profiles)."""
+"""Hours of history one forecast reads (the same hour a week before the target, 7-day profiles);
+:func:`window_rows` gives them in rows (steps).
+"""
 
 N_LAGS = 24
+"""Hourly lags of the net load (hours, whatever the step)."""
 PREDICTION_HORIZONS = (6, 12, 24)
+"""Hours ahead of the weather prediction columns ``<variable>_predicted_<hours>h``."""
 WEATHER_VARIABLES = (
     "outdoor_dry_bulb_temperature",
     "outdoor_relative_humidity",
@@ -62,6 +77,25 @@ FEATURE_NAMES = (
 )
 
 
+def check_steps_per_hour(steps_per_hour) -> int:
+    """``steps_per_hour`` as an int, if it is a whole number >= 1; else ValueError naming it."""
+    if isinstance(steps_per_hour, bool) or not isinstance(steps_per_hour, (int, np.integer)):
+        raise ValueError(f"steps_per_hour: {steps_per_hour!r} is not an int (1 = 60-min steps)")
+    if steps_per_hour < 1:
+        raise ValueError(f"steps_per_hour: {steps_per_hour} must be >= 1 (1 = 60-min steps)")
+    return int(steps_per_hour)
+
+
+def window_rows(steps_per_hour: int = 1) -> int:
+    """Rows of history one forecast reads at ``steps_per_hour``: a week of steps."""
+    return WINDOW * check_steps_per_hour(steps_per_hour)
+
+
+def step_minutes(steps_per_hour: int) -> str:
+    """``steps_per_hour`` for messages: ``"4 steps per hour (15-min)"``."""
+    return f"{steps_per_hour} steps per hour ({60 / steps_per_hour:g}-min)"
+
+
 def _rows(origins: np.ndarray, offsets) -> np.ndarray:
     """Row indices ``origins + offsets`` (broadcast) for offsets < 0: the one causal gate of this
     module.
@@ -76,10 +110,19 @@ def _past(array: np.ndarray, origins: np.ndarray, offsets) -> np.ndarray:
     return array[_rows(origins, offsets)]
 
 
-def _same_hour_offset(lead: int, days_back: int = 0) -> int:
-    """Offset of the same hour of day as the target, in the newest published day (or earlier)."""
-    days = math.ceil(lead / 24) + days_back
-    return lead - 1 - 24 * days
+def _same_hour_offset(lead: int, days_back: int = 0, steps_per_hour: int = 1) -> int:
+    """Offset of the same time of day as the target, in the newest published day (or earlier)."""
+    steps_per_day = 24 * steps_per_hour
+    days = math.ceil(lead / steps_per_day) + days_back
+    return lead - 1 - steps_per_day * days
+
+
+def _hour_means(rows: np.ndarray, steps_per_hour: int) -> np.ndarray:
+    """Rows [O, hours * steps_per_hour, B], newest first, to each hour's mean [O, hours, B]."""
+    if steps_per_hour == 1:
+        return rows
+    o, n, b = rows.shape
+    return rows.reshape(o, n // steps_per_hour, steps_per_hour, b).mean(axis=2)
 
 
 ENERGY_FEATURES = tuple(
@@ -95,10 +138,14 @@ class FeatureBuilder:
     """Builds the feature matrix for given origins and leads from [rows, building] history arrays.
 
     ``exogenous_names`` locates the weather and calendar columns by name, so the exogenous column
-    order of the caller does not matter.
+    order of the caller does not matter. ``steps_per_hour``: rows per hour (1 = hourly rows).
     """
 
-    def __init__(self, exogenous_names):
+    def __init__(self, exogenous_names, *, steps_per_hour: int = 1):
+        self.steps_per_hour = check_steps_per_hour(steps_per_hour)
+        self.steps_per_day = 24 * self.steps_per_hour
+        self.window = window_rows(self.steps_per_hour)
+        """Rows of history a forecast reads (``WINDOW`` hours)."""
         self.exogenous_names = tuple(exogenous_names)
         index = {name: i for i, name in enumerate(self.exogenous_names)}
         required = (
@@ -123,7 +170,7 @@ class FeatureBuilder:
         """Features [len(leads), len(origins), B, F] from load, solar [rows, B] and exogenous
         [rows, F].
 
-        Needs ``WINDOW <= origin <= rows`` for every origin; rows at and after each origin are
+        Needs ``window <= origin <= rows`` for every origin; rows at and after each origin are
         never read. Vectorised over origins and leads alike: training calls it with every origin
         and one lead, the online forecaster with one origin and every lead.
         """
@@ -132,8 +179,10 @@ class FeatureBuilder:
         exogenous = np.asarray(exogenous, dtype=float)
         origins = np.asarray(origins, dtype=np.int64)
         leads = np.asarray(leads, dtype=np.int64)
-        if origins.size and (origins.min() < WINDOW or origins.max() > load.shape[0]):
-            raise ValueError(f"origins: must lie in [{WINDOW}, {load.shape[0]}] (history rows)")
+        if origins.size and (origins.min() < self.window or origins.max() > load.shape[0]):
+            raise ValueError(
+                f"origins: must lie in [{self.window}, {load.shape[0]}] (history rows)"
+            )
         if leads.size and leads.min() < 1:
             raise ValueError("leads: must be >= 1")
         net = load - solar
@@ -145,16 +194,17 @@ class FeatureBuilder:
     def _origin_columns(self, net, load, solar, exogenous, origins) -> dict[str, np.ndarray]:
         """Columns independent of the lead: [O, B] per building, [O, 1] shared by buildings."""
         o = origins[:, None]
-        lags = _past(net, o, -np.arange(1, N_LAGS + 1))  # [O, 24, B]
-        week = np.arange(-WINDOW, 0)
-        irradiance_week = self._irradiance(_past(exogenous, o, week))  # [O, 168]
+        day = _past(net, o, -np.arange(1, N_LAGS * self.steps_per_hour + 1))  # [O, 24 h, B]
+        lags = _hour_means(day, self.steps_per_hour)  # [O, 24, B]
+        week = np.arange(-self.window, 0)
+        irradiance_week = self._irradiance(_past(exogenous, o, week))  # [O, 168 h]
         now = _past(exogenous, origins, -1)
         columns = {f"net_lag_{j}": lags[:, j - 1] for j in range(1, N_LAGS + 1)}
         columns.update(
             load_lag_1=_past(load, origins, -1),
             solar_lag_1=_past(solar, origins, -1),
-            net_mean_24h=lags.mean(axis=1),
-            net_std_24h=lags.std(axis=1),
+            net_mean_24h=day.mean(axis=1),
+            net_std_24h=day.std(axis=1),
             net_mean_168h=_past(net, o, week).mean(axis=1),
             load_mean_168h=_past(load, o, week).mean(axis=1),
             # PV size and orientation of this building, from its own past week: kWh per W/m2.
@@ -167,33 +217,36 @@ class FeatureBuilder:
     def _lead_columns(
         self, net, load, solar, exogenous, origins, leads, base
     ) -> dict[str, np.ndarray]:
-        """Columns of the target hour: [L, O, B] per building, [L, O, 1] shared by buildings."""
+        """Columns of the target step: [L, O, B] per building, [L, O, 1] shared by buildings."""
         o = origins[None, :]  # [1, O]
-        day1 = np.array([_same_hour_offset(h) for h in leads], dtype=np.int64)[:, None]  # [L, 1]
-        week1 = np.array([h - 1 - WINDOW * math.ceil(h / WINDOW) for h in leads], dtype=np.int64)[
+        s, per_day, window = self.steps_per_hour, self.steps_per_day, self.window
+        day1 = np.array([_same_hour_offset(h, 0, s) for h in leads], dtype=np.int64)[:, None]
+        week1 = np.array([h - 1 - window * math.ceil(h / window) for h in leads], dtype=np.int64)[
             :, None
-        ]
-        days = (day1 - 24 * np.arange(7))[:, None, :]  # [L, 1, 7]
+        ]  # [L, 1]
+        days = (day1 - per_day * np.arange(7))[:, None, :]  # [L, 1, 7]
         weather = {v: self._weather_at(exogenous, origins, v, leads) for v in WEATHER_VARIABLES}
         irradiance = weather["diffuse_solar_irradiance"] + weather["direct_solar_irradiance"]
         now = _past(exogenous, origins, -1)
-        hours_ahead = (
-            now[None, :, self._calendar["hour"]] - 1 + leads[:, None]
-        )  # CityLearn hours run 1..24
-        hour = np.mod(hours_ahead, 24) + 1
+        # Steps from the newest row's local midnight to the target. CityLearn hours run 1..24; at
+        # finer steps the column holds hour + 1 + minute / 60, rounded here to the step grid (an
+        # integer-valued float, so at 60-min steps these are the hours of before, bit for bit).
+        steps_ahead = np.round((now[None, :, self._calendar["hour"]] - 1) * s) + leads[:, None]
+        hour = np.mod(steps_ahead, per_day) / s + 1  # fractional at finer steps
         columns = dict(
             net_same_hour_1d=_past(net, o, day1),
-            net_same_hour_2d=_past(net, o, day1 - 24),
+            net_same_hour_2d=_past(net, o, day1 - per_day),
             net_same_hour_7d=_past(net, o, week1),
             net_same_hour_mean_7d=_past(net, o[..., None], days).mean(axis=2),
             load_same_hour_1d=_past(load, o, day1),
             load_same_hour_7d=_past(load, o, week1),
             solar_same_hour_1d=_past(solar, o, day1),
             solar_same_hour_max_7d=_past(solar, o[..., None], days).max(axis=2),
-            irradiance_target_prev=self._irradiance_ahead(exogenous, origins, leads - 1)[
+            # An hour before / after the target (its neighbouring hours at any step).
+            irradiance_target_prev=self._irradiance_ahead(exogenous, origins, leads - s)[
                 ..., None
             ],
-            irradiance_target_next=self._irradiance_ahead(exogenous, origins, leads + 1)[
+            irradiance_target_next=self._irradiance_ahead(exogenous, origins, leads + s)[
                 ..., None
             ],
             expected_solar_target=base["pv_per_irradiance_168h"][None] * irradiance[..., None],
@@ -202,7 +255,8 @@ class FeatureBuilder:
             hour_target_cos=np.cos(2 * np.pi * hour / 24)[..., None],
             # Day types 1..7 cycle at midnight (the 2022 data has no holiday type 8).
             day_type_target=(
-                np.mod(now[None, :, self._calendar["day_type"]] - 1 + hours_ahead // 24, 7) + 1
+                np.mod(now[None, :, self._calendar["day_type"]] - 1 + steps_ahead // per_day, 7)
+                + 1
             )[..., None],
             month=now[:, self._calendar["month"], None],
         )
@@ -222,17 +276,21 @@ class FeatureBuilder:
         ) + self._weather_at(exogenous, origins, "direct_solar_irradiance", aheads)
 
     def _weather_at(self, exogenous, origins, variable, aheads) -> np.ndarray:
-        """``variable`` at ``aheads`` [L] hours after row k-1 (<= 0: a published row), [L, O]."""
+        """``variable`` at ``aheads`` [L] steps after row k-1 (<= 0: a published row), [L, O]."""
         offsets, columns = zip(*(self._weather_source(variable, int(a)) for a in aheads))
         offsets = np.array(offsets, dtype=np.int64)[:, None]
         return exogenous[_rows(origins[None, :], offsets), np.array(columns)[:, None]]
 
     def _weather_source(self, variable, ahead) -> tuple[int, int]:
-        """(row offset from origin, column) holding ``variable`` ``ahead`` hours after row k-1."""
+        """(row offset from origin, column) holding ``variable`` ``ahead`` steps after row k-1.
+
+        The ``<hours>h`` prediction of a row is for ``hours * steps_per_hour`` steps after it.
+        """
         if ahead <= 0:
             return ahead - 1, self._actual[variable]
         for horizon in PREDICTION_HORIZONS:
-            if ahead <= horizon:
-                return ahead - 1 - horizon, self._predicted[variable, horizon]
-        # Beyond every prediction: the longest prediction of the newest row (hour k+23).
+            steps = horizon * self.steps_per_hour
+            if ahead <= steps:
+                return ahead - 1 - steps, self._predicted[variable, horizon]
+        # Beyond every prediction: the longest prediction of the newest row (24 h after it).
         return -1, self._predicted[variable, PREDICTION_HORIZONS[-1]]

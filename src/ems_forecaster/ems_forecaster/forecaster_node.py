@@ -38,6 +38,7 @@ class ForecasterNode(Node):
             settings.declare(
                 self,
                 (
+                    "site",
                     "phase",
                     "buildings",
                     "start_step",

@@ -1,10 +1,12 @@
-"""A bounded rolling buffer of the observations the forecaster has received, one row per hour."""
+"""A bounded rolling buffer of the observations the forecaster has received, one row per step."""
 
 from __future__ import annotations
 
 import dataclasses
 
 import numpy as np
+
+from .features import check_steps_per_hour
 
 
 @dataclasses.dataclass(frozen=True)
@@ -17,17 +19,19 @@ class HistoryArrays:
 
 
 class History:
-    """The newest ``window`` hours of per-building load and solar and the exogenous row.
+    """The newest ``window`` steps (rows) of per-building load and solar and the exogenous row.
 
-    ``append`` takes hour ``step``'s observation (published at the start of hour ``step + 1``);
-    steps must be consecutive. Invalid input raises ValueError naming the offending field.
+    ``append`` takes step ``step``'s observation (published at the start of step ``step + 1``);
+    steps must be consecutive. ``steps_per_hour``: rows per hour (1 = 60-min steps), for the days
+    of :meth:`padded`. Invalid input raises ValueError naming the offending field.
     """
 
-    def __init__(self, n_buildings: int, exogenous_names, window: int):
+    def __init__(self, n_buildings: int, exogenous_names, window: int, *, steps_per_hour: int = 1):
         if n_buildings < 1:
             raise ValueError("n_buildings: must be >= 1")
         if window < 1:
             raise ValueError("window: must be >= 1")
+        self.steps_per_day = 24 * check_steps_per_hour(steps_per_hour)
         self.n_buildings = int(n_buildings)
         self.exogenous_names = tuple(exogenous_names)
         self.window = int(window)
@@ -38,7 +42,7 @@ class History:
         self.last_step: int | None = None
 
     def append(self, step: int, load_b, solar_b, exogenous_row) -> None:
-        """Store hour ``step``'s observation, dropping the oldest row when full."""
+        """Store step ``step``'s observation, dropping the oldest row when full."""
         step = int(step)
         if self.last_step is not None and step != self.last_step + 1:
             raise ValueError(
@@ -70,7 +74,7 @@ class History:
         """At least ``rows`` rows: when fewer are stored, the stored block is repeated backwards.
 
         The repeat period is the largest whole number of days stored (or everything stored, under a
-        day), so padded rows keep their hour of day: a seasonal-naive cold start. Padding only ever
+        day), so padded rows keep their time of day: a seasonal-naive cold start. Padding only ever
         copies observed rows, so it cannot leak the future.
         """
         if self.n_rows == 0:
@@ -79,7 +83,8 @@ class History:
         missing = rows - self.n_rows
         if missing <= 0:
             return stored
-        period = 24 * (self.n_rows // 24) or self.n_rows
+        per_day = self.steps_per_day
+        period = per_day * (self.n_rows // per_day) or self.n_rows
         source = np.concatenate([np.mod(np.arange(-missing, 0), period), np.arange(self.n_rows)])
         return HistoryArrays(stored.load[source], stored.solar[source], stored.exogenous[source])
 

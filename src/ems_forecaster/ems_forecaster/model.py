@@ -6,17 +6,29 @@ every kWh feature are divided by the building's own mean load of the past week (
 kept raw as a feature too), and predictions multiplied back: this lowered out-of-sample MAE at
 every lead. After training every booster is rebuilt from its model string, so the in-memory model
 is exactly the one :mod:`ems_forecaster.store` writes and reads.
+
+A model is trained for one control step, ``steps_per_hour`` rows per hour (1 = 60-min rows, the
+default): its features read a week of those rows, and it refuses to serve another step
+(:meth:`NetLoadForecaster.require_steps_per_hour`).
 """
 
 from __future__ import annotations
 
+import math
 from typing import Protocol
 
 import lightgbm as lgb
 import numpy as np
 from tqdm.auto import tqdm
 
-from .features import ENERGY_FEATURES, LEVEL_FEATURE, WINDOW, FeatureBuilder
+from .features import (
+    ENERGY_FEATURES,
+    LEVEL_FEATURE,
+    FeatureBuilder,
+    check_steps_per_hour,
+    step_minutes,
+    window_rows,
+)
 
 LGBM_WEIGHT = 0.5
 MIN_LEVEL_KWH = 0.05  # floor of the normalising level: a building that is nearly idle for a week
@@ -31,14 +43,15 @@ AR_RIDGE_KWH2 = 100.0
 """Ridge (kWh^2) of each building-lead regression of :class:`RecentResidualTerm`."""
 
 
-def load_level(load: np.ndarray, origins) -> np.ndarray:
-    """Each building's normalising level at each origin [O, B]: its mean load over the WINDOW hours
-    before the origin (the ``load_mean_168h`` feature), floored at MIN_LEVEL_KWH.
+def load_level(load: np.ndarray, origins, *, steps_per_hour: int = 1) -> np.ndarray:
+    """Each building's normalising level at each origin [O, B]: its mean load (kWh per step) over
+    the WINDOW hours before the origin (the ``load_mean_168h`` feature), floored at MIN_LEVEL_KWH.
     """
+    window = window_rows(steps_per_hour)
     load = np.asarray(load, dtype=float)
     origins = np.asarray(origins, dtype=np.int64)
     csum = np.vstack([np.zeros((1, load.shape[1])), np.cumsum(load, axis=0)])
-    return np.maximum((csum[origins] - csum[origins - WINDOW]) / WINDOW, MIN_LEVEL_KWH)
+    return np.maximum((csum[origins] - csum[origins - window]) / window, MIN_LEVEL_KWH)
 
 
 class HistoryArrays(Protocol):
@@ -73,12 +86,13 @@ class LinearModel:
 class ResidualCorrector:
     """Causal online correction of the blend: a running level of each building's residual.
 
-    One value per (origin hour of day, building, lead), i.e. per building, lead and target hour of
-    day. The forecasts issued at origin ``p`` are fully resolved at origin ``p + n_leads`` (their
-    last target is hour ``p + n_leads - 1``); their residuals (actual - blend) then update the
-    values of class ``p mod 24``: ``kind="mean"`` an exponential moving average with weight
-    ``rate`` per day, ``kind="median"`` a sign step of ``rate`` kWh (a running median). The
-    forecast at origin ``o`` adds the values of class ``o mod 24``, so it reads residuals of
+    One value per (origin time of day, building, lead), i.e. per building, lead and target time
+    of day: ``steps_per_day = 24 * steps_per_hour`` classes (24 at 60-min steps). The forecasts
+    issued at origin ``p`` are fully resolved at origin ``p + n_leads`` (their last target is step
+    ``p + n_leads - 1``); their residuals (actual - blend) then update the values of class
+    ``p mod steps_per_day``: ``kind="mean"`` an exponential moving average with weight ``rate``
+    per day, ``kind="median"`` a sign step of ``rate`` kWh (a running median). The forecast at
+    origin ``o`` adds the values of class ``o mod steps_per_day``, so it reads residuals of
     origins ``<= o - n_leads`` only, whose targets are all ``<= o - 1``. The base stays the trained
     blend.
 
@@ -87,21 +101,30 @@ class ResidualCorrector:
     0.05 / 0.03 / 0.02 / 0.01: 0.8834 / 0.8822 / 0.8816 / 0.8819 (full year, in-process, PIQP).
     """
 
-    def __init__(self, n_buildings: int, n_leads: int, rate: float, kind: str = ADAPT_KIND):
+    def __init__(
+        self,
+        n_buildings: int,
+        n_leads: int,
+        rate: float,
+        kind: str = ADAPT_KIND,
+        *,
+        steps_per_hour: int = 1,
+    ):
         if kind not in ("mean", "median"):
             raise ValueError(f"kind: {kind!r}, expected 'mean' or 'median'")
         self.n_leads = int(n_leads)
         self.rate = float(rate)
         self.kind = kind
-        self.values = np.zeros((24, int(n_buildings), self.n_leads))
+        self.steps_per_day = 24 * check_steps_per_hour(steps_per_hour)
+        self.values = np.zeros((self.steps_per_day, int(n_buildings), self.n_leads))
 
     def correction(self, origin: int) -> np.ndarray:
         """[B, n_leads] to add to the blend issued at ``origin``."""
-        return self.values[int(origin) % 24]
+        return self.values[int(origin) % self.steps_per_day]
 
     def update(self, origin: int, residual: np.ndarray) -> None:
         """Residuals [B, n_leads] of the blend issued at ``origin`` (all leads resolved)."""
-        values = self.values[int(origin) % 24]
+        values = self.values[int(origin) % self.steps_per_day]
         if self.kind == "mean":
             values += self.rate * (residual - values)
         else:
@@ -183,6 +206,10 @@ class NetLoadForecaster:
     400 / 600 / 1000 trees scored 0.80767 / 0.80727 / 0.80701 / 0.80693, at 3.6 / 6.1 / 8.1 /
     13.7 ms per online 24-lead forecast. 600 keeps most of the gain at a little over twice the time
     of 150.
+
+    ``steps_per_hour`` (keyword, default 1 = 60-min rows): the rows per hour of the data it is
+    trained on and serves; leads are steps. It is a setting (a model of another step is another
+    model), recorded in :meth:`settings` when it is not 1.
     """
 
     def __init__(
@@ -199,9 +226,12 @@ class NetLoadForecaster:
         adapt_kind: str = ADAPT_KIND,
         ar_lags: int = AR_LAGS,
         ar_forget: float = AR_FORGET,
+        *,
+        steps_per_hour: int = 1,
     ):
         if n_leads < 1:
             raise ValueError("n_leads: must be >= 1")
+        self.steps_per_hour = check_steps_per_hour(steps_per_hour)
         self.n_leads = int(n_leads)
         self.seed = int(seed)
         self.params = {
@@ -244,12 +274,14 @@ class NetLoadForecaster:
         """
         load, solar, exogenous = (np.asarray(a, dtype=float) for a in (load, solar, exogenous))
         n_rows = load.shape[0]
-        if n_rows < WINDOW + self.n_leads:
+        window = self.window
+        if n_rows < window + self.n_leads:
             raise ValueError(
-                f"load: {n_rows} rows, need at least {WINDOW + self.n_leads} to train"
+                f"load: {n_rows} rows, need at least {window + self.n_leads} to train"
             )
         self._set_builder(exogenous_names)
         builder = self._builder
+        self._check_step_of(exogenous)
         net = load - solar
         self.boosters, self.linear = [], []
         counts = {"hours": n_rows, "n_buildings": load.shape[1]}
@@ -257,7 +289,7 @@ class NetLoadForecaster:
         for lead in tqdm(
             range(1, self.n_leads + 1), desc="forecaster leads", disable=not progress
         ):
-            origins = np.arange(WINDOW, n_rows - lead + 1)
+            origins = np.arange(window, n_rows - lead + 1)
             x = builder.build(load, solar, exogenous, origins, [lead])[0].reshape(
                 -1, len(builder.names)
             )
@@ -272,8 +304,11 @@ class NetLoadForecaster:
     def settings(self) -> dict:
         """Everything that decides what a fit learns (not the learned trees): equal settings and
         data give the same model, so a cached model with other settings is stale.
+
+        ``steps_per_hour`` is there only when it is not 1: the settings of a 60-min model (so its
+        file's bytes and the recipe digests of its caches) are those of before the setting existed.
         """
-        return {
+        settings = {
             "n_leads": self.n_leads,
             "seed": self.seed,
             "params": self.params,
@@ -283,10 +318,13 @@ class NetLoadForecaster:
             "ar_lags": self.ar_lags,
             "ar_forget": self.ar_forget,
         }
+        if self.steps_per_hour != 1:
+            settings["steps_per_hour"] = self.steps_per_hour
+        return settings
 
     @classmethod
     def from_settings(cls, settings: dict) -> "NetLoadForecaster":
-        """An untrained model with these :meth:`settings`."""
+        """An untrained model with these :meth:`settings` (no ``steps_per_hour``: 1)."""
         model = cls(
             settings["n_leads"],
             seed=settings["seed"],
@@ -295,6 +333,7 @@ class NetLoadForecaster:
             adapt_kind=settings["adapt_kind"],
             ar_lags=settings["ar_lags"],
             ar_forget=settings["ar_forget"],
+            steps_per_hour=settings.get("steps_per_hour", 1),
         )
         model.params = dict(settings["params"])
         return model
@@ -318,6 +357,33 @@ class NetLoadForecaster:
         model.boosters, model.linear = list(boosters), list(linear)
         model.training = dict(training or {})
         return model
+
+    @property
+    def window(self) -> int:
+        """Rows of history a forecast reads: a week of steps (168 at 60-min steps)."""
+        return window_rows(self.steps_per_hour)
+
+    def require_steps_per_hour(self, steps_per_hour: int) -> None:
+        """Raise ValueError unless the model was trained for ``steps_per_hour`` rows per hour."""
+        wanted = check_steps_per_hour(steps_per_hour)
+        if wanted != self.steps_per_hour:
+            raise ValueError(
+                f"steps_per_hour: the model was trained at {step_minutes(self.steps_per_hour)} "
+                f"steps, but {step_minutes(wanted)} steps are needed: train a model at "
+                f"steps_per_hour={wanted}"
+            )
+
+    def _check_step_of(self, exogenous: np.ndarray) -> None:
+        """Refuse training rows whose calendar ``hour`` column advances by another step."""
+        if exogenous.shape[0] < 2:
+            return
+        hour = exogenous[:, self._builder.exogenous_names.index("hour")]
+        advance = float(np.median(np.mod(np.diff(hour), 24)))
+        if not math.isclose(advance, 1.0 / self.steps_per_hour, rel_tol=1e-6):
+            raise ValueError(
+                f"steps_per_hour: {step_minutes(self.steps_per_hour)}, but the exogenous 'hour' "
+                f"column advances {advance:g} h per row (pass the data's steps_per_hour)"
+            )
 
     @property
     def feature_names(self) -> tuple[str, ...]:
@@ -353,13 +419,13 @@ class NetLoadForecaster:
 
     def _set_builder(self, exogenous_names) -> None:
         self.exogenous_names = tuple(exogenous_names)
-        self._builder = FeatureBuilder(self.exogenous_names)
+        self._builder = FeatureBuilder(self.exogenous_names, steps_per_hour=self.steps_per_hour)
         self._level_column = self._builder.names.index(LEVEL_FEATURE)
         self._energy_columns = [self._builder.names.index(n) for n in ENERGY_FEATURES]
 
     def predict(self, history: HistoryArrays, n_leads: int | None = None) -> np.ndarray:
-        """Forecast [B, n_leads] at the origin right after the newest history row (needs WINDOW
-        rows).
+        """Forecast [B, n_leads] at the origin right after the newest history row (needs
+        :attr:`window` rows).
         """
         n_leads = self.n_leads if n_leads is None else int(n_leads)
         rows = history.load.shape[0]
@@ -374,14 +440,14 @@ class NetLoadForecaster:
 
         With ``adapt`` (and ``adapt_step > 0``) the online residual correction is included exactly
         as :class:`~ems_forecaster.online.OnlineForecaster` applies it to a run fed from row 0: it
-        is learned from the blends at every origin ``WINDOW .. max(origins)``, in origin order.
+        is learned from the blends at every origin ``window .. max(origins)``, in origin order.
         """
         n_leads = self.n_leads if n_leads is None else int(n_leads)
         origins = np.asarray(origins, dtype=np.int64)
         if not (adapt and self.adapts and origins.size):
             return self._blend_origins(load, solar, exogenous, origins, n_leads)
         net = np.asarray(load, dtype=float) - np.asarray(solar, dtype=float)
-        every = np.arange(WINDOW, int(origins.max()) + 1)
+        every = np.arange(self.window, int(origins.max()) + 1)
         blend = self._blend_origins(load, solar, exogenous, every, self.n_leads)  # [O_all, B, L]
         corrector, recent = self.new_correctors(net.shape[1])
         corrected = np.empty_like(blend)
@@ -396,7 +462,7 @@ class NetLoadForecaster:
             if recent is not None:
                 base = base + recent.step(int(origin), base, net[int(origin) - 1])
             corrected[i] = base
-        return corrected[origins - WINDOW][..., :n_leads]
+        return corrected[origins - self.window][..., :n_leads]
 
     @property
     def adapts(self) -> bool:
@@ -406,7 +472,13 @@ class NetLoadForecaster:
     def new_correctors(self, n_buildings: int):
         """Fresh (ResidualCorrector | None, RecentResidualTerm | None) for a run."""
         corrector = (
-            ResidualCorrector(n_buildings, self.n_leads, self.adapt_step, self.adapt_kind)
+            ResidualCorrector(
+                n_buildings,
+                self.n_leads,
+                self.adapt_step,
+                self.adapt_kind,
+                steps_per_hour=self.steps_per_hour,
+            )
             if self.adapt_step > 0
             else None
         )

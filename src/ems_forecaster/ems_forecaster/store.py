@@ -6,7 +6,9 @@ dated 1980-01-01, so equal models give equal bytes), written beside its path and
 place (readers never see half a model). Its members:
 
 - ``manifest.json``: ``format``, ``format_version``, ``settings`` (``n_leads``, ``seed``, the
-  LightGBM ``params``, ``n_estimators``, the online corrections), ``exogenous_names``,
+  LightGBM ``params``, ``n_estimators``, the online corrections and, for a model of finer control
+  steps than 60 min, ``steps_per_hour``: absent, as in every file before it existed, it is 1),
+  ``exogenous_names``,
   ``features`` (the feature columns, in order), ``training`` (phase, buildings, hours),
   ``lightgbm`` (the version that wrote it, for information) and ``files``: the sha256 of every
   other member;
@@ -271,14 +273,14 @@ def _manifest(path: pathlib.Path, text: bytes) -> dict:
     ):
         if not isinstance(manifest.get(field), kind):
             raise ModelFileError(f"{where}: {field}: missing or not a JSON {kind.__name__}")
-    settings = manifest["settings"]
-    expected = NetLoadForecaster(1).settings()
+    settings = _with_step(manifest["settings"])
+    expected = _with_step(NetLoadForecaster(1).settings())
     for key in sorted(set(expected) | set(settings)):
         if key not in settings or key not in expected:
             state = "missing" if key not in settings else "not a setting of this version"
             raise ModelFileError(f"{where}: settings.{key}: {state}")
     try:
-        rebuilt = NetLoadForecaster.from_settings(settings).settings()
+        rebuilt = _with_step(NetLoadForecaster.from_settings(settings).settings())
     except (TypeError, ValueError) as err:
         raise ModelFileError(f"{where}: settings: {err}") from None
     for key in expected:
@@ -287,7 +289,9 @@ def _manifest(path: pathlib.Path, text: bytes) -> dict:
     names = manifest["exogenous_names"]
     if not all(isinstance(n, str) for n in names):
         raise ModelFileError(f"{where}: exogenous_names: not all strings")
-    if manifest["features"] != list(FeatureBuilder(tuple(names)).names):
+    if manifest["features"] != list(
+        FeatureBuilder(tuple(names), steps_per_hour=settings["steps_per_hour"]).names
+    ):
         raise ModelFileError(
             f"{where}: features: not the columns this version builds from its "
             f"exogenous_names (a model of another version)"
@@ -295,14 +299,19 @@ def _manifest(path: pathlib.Path, text: bytes) -> dict:
     return manifest
 
 
+def _with_step(settings: dict) -> dict:
+    """``settings`` with ``steps_per_hour``, 1 where absent (60-min models, older files)."""
+    return {"steps_per_hour": 1, **settings}
+
+
 def _check_request(path, manifest: dict, n_leads, recipe, training) -> None:
     where = f"{path}: {MANIFEST}"
-    settings = manifest["settings"]
+    settings = _with_step(manifest["settings"])
     if n_leads is not None and settings["n_leads"] < int(n_leads):
         raise ModelFileError(
             f"{where}: settings.n_leads: {settings['n_leads']}, at least {int(n_leads)} needed"
         )
-    for key, value in (recipe or {}).items():
+    for key, value in (_with_step(recipe) if recipe else {}).items():  # its step, 1 if absent
         if settings.get(key) != value:
             raise ModelFileError(
                 f"{where}: settings.{key}: {settings.get(key)!r}, {value!r} needed"

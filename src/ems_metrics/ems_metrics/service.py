@@ -22,9 +22,23 @@ from .kpis import KpiTracker
 class MetricsService:
     """Forecast metrics and district KPIs of a run so far, fed one message at a time."""
 
-    def __init__(self, horizon: int, end_step: int | None = None):
+    def __init__(
+        self,
+        horizon: int,
+        end_step: int | None = None,
+        *,
+        load_factor_window: int | None = None,
+        labelled_windows: bool = False,
+        with_export_price: bool = False,
+    ):
         self.horizon = int(horizon)
-        self.kpis = KpiTracker()
+        # KpiTracker's options: the load-factor block in steps (default 730), or windows by the
+        # label each observation gives; an export price each observation gives.
+        self.kpis = KpiTracker(
+            load_factor_window,
+            labelled_windows=labelled_windows,
+            with_export_price=with_export_price,
+        )
         self.effective = ForecastTracker(end_step=end_step)
         self.issued = ForecastTracker(end_step=end_step)
         self.last_step = None
@@ -35,9 +49,21 @@ class MetricsService:
         self.recent_actuals = collections.deque(maxlen=2 * self.horizon)  # (step, actual[B])
 
     def on_observation(
-        self, step, net_kwh, load_kwh, solar_kwh, previous_price, previous_carbon
+        self,
+        step,
+        net_kwh,
+        load_kwh,
+        solar_kwh,
+        previous_price,
+        previous_carbon,
+        window_label=None,
+        previous_export_price=None,
     ) -> dict:
-        """Take the observation of hour ``step`` and return the report; ValueError if unusable."""
+        """Take the observation of hour ``step`` and return the report; ValueError if unusable.
+
+        ``window_label`` and ``previous_export_price`` are those of the step it carries (step - 1),
+        given when the KPI tracker takes them (see ``__init__``).
+        """
         # Every check before any state changes: a rejected observation leaves no trace.
         step = int(step)
         if self.last_step is not None and step <= self.last_step:
@@ -59,8 +85,21 @@ class MetricsService:
                 raise ValueError(
                     f"{name}: expected a finite value in [0, {MAX_ABS:g}], got {value}"
                 )
+        if previous_export_price is not None and not abs(float(previous_export_price)) <= MAX_ABS:
+            raise ValueError(
+                "previous_export_price_per_kwh: expected a finite value in "
+                f"[-{MAX_ABS:g}, {MAX_ABS:g}], got {previous_export_price}"
+            )
+        # the tracker checks its options before it changes: first, so a rejection leaves no trace
+        self.kpis.update(
+            net,
+            uncontrollable,
+            previous_price,
+            previous_carbon,
+            window_label,
+            previous_export_price,
+        )
         self.n_buildings = b
-        self.kpis.update(net, uncontrollable, previous_price, previous_carbon)
         self.recent_actuals.append((step - 1, uncontrollable))
         self.effective.observe_actual(step - 1, uncontrollable)
         self.issued.observe_actual(step - 1, uncontrollable)

@@ -31,11 +31,11 @@ from ems_core.node import run_clock_owner
 from ems_core.schedule import ReplanSchedule
 from ems_core.status import REJECTED_PLAN, Applied
 from ems_msgs.msg import BatteryPlan, CommunityObservation, MetricsReport
+from ems_site.source import of_params
 
 from .bag import BagRecorder, offered_qos_of
 from .bag_data import battery_custom_data, last_observation, recorded_run
 from .community import Community
-from .dataset import load_phase
 from .lockstep import LockStep, pace
 from .loop import ControlLoop
 
@@ -72,6 +72,7 @@ class CommunityNode(Node, LockStep):
         self.params = settings.declare(
             self,
             (
+                "site",
                 "phase",
                 "buildings",
                 "start_step",
@@ -101,8 +102,7 @@ class CommunityNode(Node, LockStep):
             run = recorded_run(self.params["data_bag"])
             data, start, hours = run.data, run.start_step, run.hours
         else:
-            buildings = [b for b in str(self.params["buildings"]).split(",") if b.strip()] or None
-            data = load_phase(str(self.params["phase"]), buildings)
+            data = of_params(self.params)
             start, hours = int(self.params["start_step"]), int(self.params["hours"])
         schedule = ReplanSchedule.for_run(
             start, int(self.params["v_o"])
@@ -134,7 +134,7 @@ class CommunityNode(Node, LockStep):
         self.obs_pub = self.counted_publisher(OBSERVATION.name)
         custom = {
             f"ems.{k}": self.params[k]
-            for k in ("phase", "buildings", "v_o", "horizon", "data_bag")
+            for k in ("site", "phase", "buildings", "v_o", "horizon", "data_bag")
         }
         custom.update(
             {

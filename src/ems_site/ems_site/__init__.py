@@ -1,0 +1,1 @@
+"""A site: the folder a user writes about their building, and everything that reads it."""

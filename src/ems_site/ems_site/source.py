@@ -1,0 +1,30 @@
+"""Which data a run reads: a site folder, else a CityLearn 2022 phase (one owner of the rule)."""
+
+from __future__ import annotations
+
+from .data import CommunityData
+
+
+def building_list(text) -> list[str] | None:
+    """The ``buildings`` setting as a list of ids, or None for every building."""
+    return [b.strip() for b in str(text or "").split(",") if b.strip()] or None
+
+
+def community_data(site="", phase="3", buildings=None) -> CommunityData:
+    """The run's data: ``site`` (a folder, docs/site-format.md) if given, else the phase."""
+    if isinstance(buildings, str) or buildings is None:
+        buildings = building_list(buildings)
+    if str(site or "").strip():
+        from .loader import load_site
+
+        return load_site(str(site).strip(), buildings)
+    from .citylearn import load_phase
+
+    return load_phase(phase, buildings)
+
+
+def of_params(params) -> CommunityData:
+    """The data a run's settings (``site``, ``phase``, ``buildings``) name."""
+    return community_data(
+        params.get("site", ""), params.get("phase", "3"), params.get("buildings")
+    )
