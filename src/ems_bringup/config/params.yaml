@@ -8,15 +8,15 @@
     phase: "3"
     # comma-separated building ids, e.g. 11,12; empty: all of the phase
     buildings: ""
-    # first hour of the run (uncontrolled, as in CityLearn) [h] (>= 0)
+    # first step of the run (uncontrolled, as in CityLearn); 24h: in hours [steps] (>= 0)
     start_step: 0
-    # hours simulated [h] (>= 2)
+    # steps simulated (hours at 60-min steps); 168h: in hours [steps] (>= 2)
     hours: 8760
     # seed of every random draw (training, scenarios) (>= 0)
     seed: 0
     # start a new bag file past this size; 0: one file [MB] (>= 0)
     bag_split_mb: 0.0
-    # forecast revision period [h] (>= 1)
+    # forecast revision period [steps] (>= 1)
     v_f: 1
     # what the forecaster issues (one of point, scenarios, perfect, replay)
     forecast: "point"
@@ -30,9 +30,9 @@
     revision_blend: 0.0
     # forecast=replay: issue the forecasts recorded in this bag
     replay_bag: ""
-    # re-optimisation (commitment) period, <= v_f and <= horizon [h] (>= 1)
+    # re-optimisation (commitment) period, <= v_f and <= horizon [steps] (>= 1)
     v_o: 1
-    # optimiser horizon H [h] (>= 1)
+    # optimiser horizon H; 24h: in hours [steps] (>= 1)
     horizon: 24
     # ramping term in the objective (lambda 0.5, else 0)
     switching_costs: true
@@ -48,5 +48,5 @@
     plan_timeout_s: 30.0
     # adaptive commitment (v_o = 1): re-solve only when the forecast moved by more; 0: off [kWh] (>= 0)
     adaptive_revision_kwh: 0.0
-    # adaptive commitment: ... or when the plan is this old [h] (>= 1)
+    # adaptive commitment: ... or when the plan is this old [steps] (>= 1)
     adaptive_max_v: 12

@@ -475,18 +475,23 @@ def _train(args) -> int:
     from ems_forecaster import store
     from ems_forecaster.training import evaluate, train_from_phase
 
+    if args.leads is not None and args.leads < 1:
+        raise CliError("--leads: must be >= 1")
     if args.trees is not None and args.trees < 1:
         print("ems train: --trees: must be >= 1", file=sys.stderr)
         return 2
-    if args.trees is not None and not args.model:
+    if args.trees is not None and not args.model and not args.site:
         print(
             "ems train: --trees needs --model (the cache holds the default settings only)",
             file=sys.stderr,
         )
         return 2
+    options = {} if args.trees is None else {"n_estimators": args.trees}
+    if args.site:
+        return _train_site(args, options)
+    args.leads = 24 if args.leads is None else args.leads
     path = _output_file(store.model_path(args.leads, args.seed, args.model))
     path.parent.mkdir(parents=True, exist_ok=True)
-    options = {} if args.trees is None else {"n_estimators": args.trees}
     model = train_from_phase(
         store.TRAINING_PHASE,
         store.TRAINING_BUILDINGS,
@@ -498,6 +503,26 @@ def _train(args) -> int:
     )
     report = evaluate(model, phase="3")
     print(json.dumps({"model": str(path), "phase3": report}, default=float))
+    return 0
+
+
+def _train_site(args, options) -> int:
+    from ems_forecaster import store
+    from ems_forecaster.training import train_on_site
+    from ems_site.loader import load_site
+
+    data = load_site(_input_dir(args.site))
+    leads = args.leads if args.leads is not None else 24 * data.steps_per_hour
+    if args.model:
+        path = _output_file(args.model)
+    else:
+        path = store.site_model_path(data, leads, args.seed)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        _, report = train_on_site(data, leads, args.seed, path, True, **options)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    print(json.dumps({"model": str(path), "leads": leads, **report}, default=float))
     return 0
 
 
@@ -649,9 +674,15 @@ def main(argv=None) -> int:
     )
     config.set_defaults(func=_config)
     train = sub.add_parser(
-        "train", help="fit the global forecaster on buildings 1-5 and evaluate on 11-17"
+        "train",
+        help="fit the global forecaster on buildings 1-5 (evaluated on 11-17), or a site's own",
     )
-    train.add_argument("--leads", type=int, default=24)
+    train.add_argument(
+        "--leads", type=int, help="forecast leads in steps (default: 24 h of the data's steps)"
+    )
+    train.add_argument(
+        "--site", help="train on this site's own history (time-ordered split) instead"
+    )
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--model", help="where to save it (default: the cache that `ems run` uses)")
     train.add_argument(
@@ -692,6 +723,18 @@ def _site_parser(sub) -> None:
     )
     imp.add_argument("--time-zone", default="UTC", help="IANA zone of the files' clock")
     imp.add_argument(
+        "--days",
+        metavar="FIRST,N",
+        help="only N days from day FIRST (0: the first), e.g. 0,28 for four weeks",
+    )
+    imp.add_argument(
+        "--step-minutes",
+        type=int,
+        default=60,
+        help="write the site at this finer step (hourly energy split evenly, weather "
+        "interpolated)",
+    )
+    imp.add_argument(
         "--price-per-kwh", type=float, help="flat import price where there is no pricing file"
     )
     imp.add_argument(
@@ -721,6 +764,13 @@ def _site_import(args) -> int:
         price_per_kwh=args.price_per_kwh,
         carbon_kg_per_kwh=args.carbon_kg_per_kwh,
     )
+    if args.days:
+        first, _, n = args.days.partition(",")
+        try:
+            site = site.days(int(first), int(n))
+        except ValueError:
+            raise CliError(f"--days: {args.days!r}: expected FIRST,N (whole days)") from None
+    site = site.at_step(args.step_minutes)
     site.assemble()  # the site loads before anything is written
     write_site(site, out)
     print(

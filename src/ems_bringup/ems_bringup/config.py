@@ -68,6 +68,15 @@ def load_config(
     missing = sorted(set(KEYS) - set(raw))
     if missing:
         raise ConfigError(f"{missing[0]}: missing from {path}")
+    if any(isinstance(raw[k], str) and raw[k].strip().endswith("h") for k in settings.STEP_KEYS):
+        from ems_site.data import SiteError
+        from ems_site.source import step_minutes
+
+        try:
+            step = step_minutes({"site": raw["site"]})
+            raw.update({k: settings.hours_to_steps(k, raw[k], step) for k in settings.STEP_KEYS})
+        except (SiteError, ValueError) as exc:
+            raise ConfigError(str(exc)) from None
     cfg = {k: _coerce(k, raw[k]) for k in KEYS}
     validate(cfg)
     return cfg
@@ -115,6 +124,16 @@ def validate(cfg: dict) -> None:
         data = of_params(cfg)
     except SiteError as exc:
         raise ConfigError(str(exc)) from None
+    from ems_forecaster.factory import uses_model
+    from ems_forecaster.store import steps_per_hour_of
+
+    model = cfg["model_path"] and uses_model(cfg) and steps_per_hour_of(cfg["model_path"])
+    if model and model != data.steps_per_hour:
+        raise ConfigError(
+            f"model_path: {cfg['model_path']} was trained at {model} steps per hour "
+            f"({60 // model}-minute steps); the data has {data.steps_per_hour} "
+            f"({data.step_minutes}-minute steps): train one for it (ems train --site)"
+        )
     if (
         cfg["start_step"] < 0
         or cfg["start_step"] + cfg["hours"] > data.n_hours
@@ -122,7 +141,7 @@ def validate(cfg: dict) -> None:
     ):
         raise ConfigError(
             f"hours: start_step {cfg['start_step']} + hours {cfg['hours']} must lie within the "
-            f"{data.n_hours} hours of the data (and hours >= 2)"
+            f"{data.n_steps} steps of the data (and hours >= 2)"
         )
 
 

@@ -30,7 +30,7 @@ def run_inproc(cfg: dict, progress: bool = True) -> dict:
     com = Community(data, cfg["start_step"], cfg["hours"], price_horizon=cfg["horizon"])
     forecasts = make_forecast_service(cfg)
     planner = make_planner(cfg, com.n_buildings)
-    metrics = MetricsService(cfg["horizon"], end_step=com.end)
+    metrics = MetricsService.for_data(cfg["horizon"], com.end, data)
     loop = ControlLoop(com, planner.schedule, cfg["plan_timeout_s"])
     plans, solve_times, report = [], [], {}
     fan, points = {}, {}  # the forecasts the report's fan chart and revision plot show

@@ -12,7 +12,7 @@ import pandas as pd
 import yaml
 
 from ems_core.status import is_fallback_text
-from ems_metrics.kpis import district_kpis
+from ems_metrics.kpis import district_kpis, load_factor_window
 
 KPI_KEYS = (
     "cost",
@@ -36,12 +36,21 @@ def save_config(out: pathlib.Path, cfg: dict) -> pathlib.Path:
 def kpis_from_timeseries(ts: pd.DataFrame) -> dict:
     """The district KPIs of a run, recomputed from its timeseries."""
     wide = lambda col: ts.pivot(index="step", columns="building_id", values=col).to_numpy()  # noqa: E731
-    hourly = ts.groupby("step")[["price_per_kwh", "carbon_kg_per_kwh"]].first()
+    site = [c for c in ("step_minutes", "export_price_per_kwh", "kpi_window") if c in ts]
+    hourly = ts.groupby("step")[["price_per_kwh", "carbon_kg_per_kwh", *site]].first()
+    options = {}  # a site's step, calendar windows and export price (Community.timeseries)
+    if "kpi_window" in hourly:
+        options["window_labels"] = hourly["kpi_window"].to_numpy()
+    elif "step_minutes" in hourly:
+        options["window"] = load_factor_window(float(hourly["step_minutes"].iloc[0]) / 60)
+    if "export_price_per_kwh" in hourly:
+        options["export_price_per_kwh"] = hourly["export_price_per_kwh"].to_numpy()
     return district_kpis(
         wide("net_consumption_kwh"),
         wide("net_consumption_no_battery_kwh"),
         hourly["price_per_kwh"].to_numpy(),
         hourly["carbon_kg_per_kwh"].to_numpy(),
+        **options,
     )
 
 

@@ -10,6 +10,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
 
 FAN_EVERY_H = 12  # the fan chart shows the forecasts issued every 12 h from the run's start
 
@@ -38,6 +39,26 @@ def plot_figures(
         (out / "calibration.png").unlink(missing_ok=True)  # a point run: no calibration to show
 
 
+def time_axis(ts):
+    """(x of steps, steps per week, axis label): each step's local wall-clock start where the
+    timeseries has it (a site's ``time`` column, ISO 8601 with offset), else the step numbers.
+    """
+    if "time" not in ts:
+        return (lambda steps: np.asarray(steps)), 168, "hour"
+    first = ts.groupby("step")["time"].first()
+    local = pd.DatetimeIndex(pd.to_datetime(first.str[:19]))  # the wall clock, offset dropped
+    minutes = int(ts["step_minutes"].iloc[0])
+    s0, n = int(first.index[0]), len(first)
+
+    def x(steps):
+        i = np.asarray(steps, dtype=np.int64) - s0
+        inside = local[np.clip(i, 0, n - 1)]
+        beyond = pd.to_timedelta(np.clip(i - (n - 1), 0, None) * minutes, unit="min")
+        return inside + beyond
+
+    return x, 7 * 24 * 60 // minutes, f"local time (UTC{first.iloc[0][19:]})"
+
+
 def plot_report(
     path,
     ts,
@@ -51,48 +72,55 @@ def plot_report(
     """
     district = ts.groupby("step")[["net_consumption_kwh", "net_consumption_no_battery_kwh"]].sum()
     steps = district.index.to_numpy()
+    x, per_week, unit = time_axis(ts)
     if week_start is None:
-        offset = max(0, min(len(steps) - 168, len(steps) // 2))
+        offset = max(0, min(len(steps) - per_week, len(steps) // 2))
         week_start = int(steps[0] + offset - offset % FAN_EVERY_H)
         if fan_hours:
             week_start = max(int(steps[0]), min(fan_hours) - 12)
-    week = (steps >= week_start) & (steps < week_start + 168)
+    week = (steps >= week_start) & (steps < week_start + per_week)
 
     fig, axes = plt.subplots(2, 2, figsize=(15, 9), constrained_layout=True)
     ax = axes[0, 0]
     ax.plot(
-        steps[week],
+        x(steps[week]),
         district["net_consumption_no_battery_kwh"].to_numpy()[week],
         label="no battery",
         color="0.6",
     )
     ax.plot(
-        steps[week], district["net_consumption_kwh"].to_numpy()[week], label="with EMS", color="C0"
+        x(steps[week]),
+        district["net_consumption_kwh"].to_numpy()[week],
+        label="with EMS",
+        color="C0",
     )
-    ax.set(title="District net consumption (one week)", xlabel="hour", ylabel="kWh")
+    ax.set(title="District net consumption (one week)", xlabel=unit, ylabel="kWh")
     ax.axhline(0, color="k", lw=0.5)
     ax.legend()
 
     ax = axes[0, 1]
     soc = ts.pivot(index="step", columns="building_id", values="soc_kwh")
-    soc.loc[week_start : week_start + 167].plot(ax=ax, lw=1)
+    soc = soc.loc[week_start : week_start + per_week - 1]
+    for building in soc.columns:
+        ax.plot(x(soc.index.to_numpy()), soc[building].to_numpy(), lw=1, label=building)
     ax.legend(fontsize=7, ncol=4, loc="upper right")
-    ax.set(title="State of charge per building (same week)", xlabel="hour", ylabel="kWh")
+    ax.set(title="State of charge per building (same week)", xlabel=unit, ylabel="kWh")
 
     ax = axes[1, 0]
     actual = ts.groupby("step")["net_consumption_no_battery_kwh"].sum()
-    ax.plot(actual.loc[week_start : week_start + 167], color="k", lw=1.5, label="actual")
+    shown = actual.loc[week_start : week_start + per_week - 1]
+    ax.plot(x(shown.index.to_numpy()), shown.to_numpy(), color="k", lw=1.5, label="actual")
     if forecasts:
         origins = sorted(
             o
             for o in forecasts
-            if week_start <= o < week_start + 168
+            if week_start <= o < week_start + per_week
             and (o in fan_hours if fan_hours else is_fan_origin(o, week_start))
         )
         for i, o in enumerate(origins):
             fc = np.asarray(forecasts[o])  # [N, B, L]
             district_fc = fc.sum(axis=1)
-            hours = np.arange(o, o + district_fc.shape[1])
+            hours = x(np.arange(o, o + district_fc.shape[1]))
             color = plt.cm.viridis(i / max(1, len(origins) - 1))
             if district_fc.shape[0] > 1:
                 lo, hi = np.quantile(district_fc, [0.1, 0.9], axis=0)
@@ -100,10 +128,13 @@ def plot_report(
             ax.plot(hours, np.median(district_fc, axis=0), color=color, lw=1)
     ax.set(
         title=f"District uncontrollable net load: forecasts issued every {FAN_EVERY_H} h",
-        xlabel="hour",
+        xlabel=unit,
         ylabel="kWh",
     )
     ax.legend()
+    if unit != "hour":
+        for a in (axes[0, 0], axes[0, 1], axes[1, 0]):
+            a.tick_params(axis="x", labelrotation=30)
 
     ax = axes[1, 1]
     kpis = result["kpis"]

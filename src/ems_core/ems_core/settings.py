@@ -51,8 +51,12 @@ class RunSettings:
     buildings: str = setting(
         "", "comma-separated building ids, e.g. 11,12; empty: all of the phase"
     )
-    start_step: int = setting(0, "first hour of the run (uncontrolled, as in CityLearn)", "h", 0)
-    hours: int = setting(8760, "hours simulated", "h", 2)
+    start_step: int = setting(
+        0, "first step of the run (uncontrolled, as in CityLearn); 24h: in hours", "steps", 0
+    )
+    hours: int = setting(
+        8760, "steps simulated (hours at 60-min steps); 168h: in hours", "steps", 2
+    )
     seed: int = setting(0, "seed of every random draw (training, scenarios)", "", 0)
     bag_split_mb: float = setting(
         0.0, "start a new bag file past this size; 0: one file", "MB", 0.0
@@ -63,7 +67,7 @@ class RunSettings:
 class ForecastSettings:
     """The forecaster: what it issues and how often."""
 
-    v_f: int = setting(1, "forecast revision period", "h", 1)
+    v_f: int = setting(1, "forecast revision period", "steps", 1)
     forecast: str = setting("point", "what the forecaster issues", choices=FORECAST_MODES)
     generator: str = setting(
         "gaussian_proportional",
@@ -89,8 +93,8 @@ class ForecastSettings:
 class PlanSettings:
     """The optimiser: FHC with a commitment period."""
 
-    v_o: int = setting(1, "re-optimisation (commitment) period, <= v_f and <= horizon", "h", 1)
-    horizon: int = setting(24, "optimiser horizon H", "h", 1)
+    v_o: int = setting(1, "re-optimisation (commitment) period, <= v_f and <= horizon", "steps", 1)
+    horizon: int = setting(24, "optimiser horizon H; 24h: in hours", "steps", 1)
     switching_costs: bool = setting(True, "ramping term in the objective (lambda 0.5, else 0)")
     solver: str = setting("piqp", "CasADi solver plugin", choices=SOLVERS)
     model_efficiency: float = setting(
@@ -118,11 +122,30 @@ class PlanSettings:
         0.0,
     )
     adaptive_max_v: int = setting(
-        12, "adaptive commitment: ... or when the plan is this old", "h", 1
+        12, "adaptive commitment: ... or when the plan is this old", "steps", 1
     )
 
 
 SECTIONS = (RunSettings, ForecastSettings, PlanSettings)
+STEP_KEYS = ("start_step", "hours", "v_f", "v_o", "horizon", "adaptive_max_v")
+"""Keys counted in control steps; a value such as ``24h`` is hours, in the data's steps."""
+
+
+def hours_to_steps(key: str, value, step_minutes: int):
+    """``value`` of a STEP_KEYS ``key`` in steps: ``"6h"`` is 6 hours at the data's step."""
+    if key not in STEP_KEYS or not isinstance(value, str) or not value.strip().endswith("h"):
+        return value
+    text = value.strip()[:-1]
+    try:
+        hours = float(text)
+    except ValueError:
+        raise ValueError(
+            f"{key}: {value!r} is not a number of steps or hours (e.g. 24h)"
+        ) from None
+    steps = hours * 60 / step_minutes
+    if not math.isfinite(steps) or steps != round(steps):
+        raise ValueError(f"{key}: {value!r} is not a whole number of {step_minutes}-minute steps")
+    return int(round(steps))
 
 
 @dataclasses.dataclass(frozen=True)

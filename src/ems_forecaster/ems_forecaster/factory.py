@@ -5,6 +5,7 @@ from __future__ import annotations
 from ems_core.settings import (
     FORECAST_MODES,
 )  # the option names are the settings' (replay: `replay_bag`)
+from ems_site.source import step_minutes
 
 from .service import ForecastService
 
@@ -27,6 +28,8 @@ def prepare(params: dict, progress: bool = True) -> str:
     n_leads = int(params["horizon"]) + int(params["v_f"]) - 1
     seed = int(params.get("seed", 0))
     given = params.get("model_path") or None
+    if not given and step_minutes(params) != 60:  # no global model at this step: the site's own
+        return str(site_model(params, n_leads, seed, progress))
     path = store.model_path(n_leads, seed, given)
     model = store.load_or_train(n_leads, seed, given, progress)
     if (
@@ -37,6 +40,21 @@ def prepare(params: dict, progress: bool = True) -> str:
 
         load_or_fit_library(model, path, progress)
     return str(path)
+
+
+def site_model(params: dict, n_leads: int, seed: int, progress: bool = True):
+    """The path of the site's own model (trained on its history once, then cached)."""
+    from ems_site.source import of_params
+
+    from . import store
+    from .training import train_on_site
+
+    data = of_params({**params, "buildings": ""})
+    path = store.site_model_path(data, n_leads, seed)
+    if not path.exists():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        train_on_site(data, n_leads, seed, path, progress)
+    return path
 
 
 def make_forecast_service(params: dict, progress: bool = True):
@@ -88,7 +106,7 @@ def make_forecast_service(params: dict, progress: bool = True):
 
     given = params.get("model_path") or None
     model = store.load_or_train(n_leads, seed, given, progress)  # as `prepare`: cached
-    forecaster = OnlineForecaster(model)
+    forecaster = OnlineForecaster(model, steps_per_hour=60 // step_minutes(params))
     if mode == "point":
         return ForecastService(
             forecaster, v_f, horizon, first_step, "lgbm+linear/point", revision_blend=blend

@@ -71,6 +71,18 @@ def default_path(n_leads: int, seed: int) -> pathlib.Path:
     return cache_dir() / f"forecaster_leads{int(n_leads)}_seed{int(seed)}{SUFFIX}"
 
 
+def site_model_path(data, n_leads: int, seed: int) -> pathlib.Path:
+    """The cached model of a site trained on its own history (``ems train --site``): keyed by
+    the site's name and a digest of its data, so new history means a new model.
+    """
+    digest = hashlib.sha256()
+    for a in (data.non_shiftable_load_kwh, data.solar_generation_kwh, data.exogenous):
+        digest.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
+    slug = re.sub(r"[^A-Za-z0-9_.-]+", "_", str(data.phase)).strip("_") or "site"
+    name = f"forecaster_leads{int(n_leads)}_seed{int(seed)}_step{data.step_minutes}{SUFFIX}"
+    return cache_dir() / "sites" / f"{slug}-{digest.hexdigest()[:12]}" / name
+
+
 def model_path(n_leads: int, seed: int, path: str | os.PathLike | None = None) -> pathlib.Path:
     """``path`` if given, else the cached default model's path."""
     return pathlib.Path(path) if path else default_path(n_leads, seed)
@@ -189,6 +201,18 @@ def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
 
 
 # ------------------------------------------------------------------ load
+def steps_per_hour_of(path) -> int | None:
+    """The control step a model file was trained for (steps per hour), from its manifest
+    alone; None if the file cannot tell (``load`` then says why).
+    """
+    try:
+        with zipfile.ZipFile(path) as archive:
+            manifest = json.loads(archive.read(MANIFEST))
+        return int(manifest["settings"].get("steps_per_hour", 1))
+    except Exception:  # not a model file: load() names the problem
+        return None
+
+
 def load(
     path, n_leads: int | None = None, recipe: dict | None = None, training: dict | None = None
 ) -> NetLoadForecaster:

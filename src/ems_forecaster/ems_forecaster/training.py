@@ -71,3 +71,71 @@ def evaluate(
         "mae_by_lead": error.mean(axis=(0, 1)).tolist(),
         "mae_by_building": dict(zip(data.building_ids, error.mean(axis=(0, 2)).tolist())),
     }
+
+
+def train_on_site(
+    data,
+    n_leads: int,
+    seed: int = 0,
+    path=None,
+    progress: bool = True,
+    validation_fraction: float = 0.2,
+    **model_options,
+):
+    """Fit a model on a site's own history (a CommunityData at its step), time-ordered.
+
+    The first ``1 - validation_fraction`` of the steps train a model scored on the rest (its
+    forecasts from origins there, beside the same-time-yesterday forecast); the model returned,
+    and saved to ``path``, is then fitted on the whole history. Returns (model, report).
+    """
+    s = data.steps_per_hour
+    model = NetLoadForecaster(n_leads, seed=seed, steps_per_hour=s, **model_options)
+    need = model.window + n_leads
+    if data.n_steps < need:
+        raise ValueError(
+            f"history: {data.n_steps} steps, need at least {need} (a week and the horizon) to "
+            "train on the site; until then the global model serves"
+        )
+    report = {"site": data.phase, "steps": int(data.n_steps), "step_minutes": data.step_minutes}
+    split = int(data.n_steps * (1 - validation_fraction))
+    if validation_fraction > 0 and split >= need and data.n_steps - split >= n_leads + 1:
+        early = NetLoadForecaster(n_leads, seed=seed, steps_per_hour=s, **model_options)
+        early.fit(
+            data.non_shiftable_load_kwh[:split],
+            data.solar_generation_kwh[:split],
+            data.exogenous[:split],
+            EXOGENOUS_COLUMNS,
+            progress=progress,
+        )
+        net = data.uncontrollable_net_load_kwh
+        origins = np.arange(max(split, model.window), data.n_steps - n_leads + 1)
+        forecast = early.predict_origins(
+            data.non_shiftable_load_kwh,
+            data.solar_generation_kwh,
+            data.exogenous,
+            origins,
+            n_leads,
+        )
+        actual = net[origins[:, None] + np.arange(n_leads)].transpose(0, 2, 1)
+        day = 24 * s  # the same time a day before each target, as published at the origin
+        lag = day * np.ceil(np.arange(1, n_leads + 1) / day).astype(int)
+        naive = net[origins[:, None] + np.arange(n_leads) - lag].transpose(0, 2, 1)
+        report.update(
+            train_steps=split,
+            validation_origins=int(origins.size),
+            validation_mae=float(np.abs(forecast - actual).mean()),
+            validation_mae_same_time_yesterday=float(np.abs(naive - actual).mean()),
+        )
+    model.fit(
+        data.non_shiftable_load_kwh,
+        data.solar_generation_kwh,
+        data.exogenous,
+        EXOGENOUS_COLUMNS,
+        progress=progress,
+        training=describe(data),
+    )
+    if path is not None:
+        from . import store
+
+        store.save(model, path)
+    return model, report

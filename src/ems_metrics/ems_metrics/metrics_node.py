@@ -8,6 +8,7 @@ from ems_core import settings
 from ems_core.contract import FORECAST, METRICS, OBSERVATION, publisher, subscription
 from ems_core.node import join_when_matched, spin
 from ems_msgs.msg import CommunityObservation, MetricsReport, ScenarioForecast
+from ems_site.source import of_params
 
 from .service import MetricsService
 
@@ -17,10 +18,12 @@ class MetricsNode(Node):
 
     def __init__(self, **node_options):
         super().__init__("metrics", **node_options)
-        params = settings.declare(self, ("horizon", "start_step", "hours"))
-        self.service = MetricsService(
-            params["horizon"], end_step=params["start_step"] + params["hours"]
+        params = settings.declare(
+            self, ("site", "phase", "buildings", "horizon", "start_step", "hours")
         )
+        end = params["start_step"] + params["hours"]
+        # the data's step, load-factor windows and export price
+        self.service = MetricsService.for_data(params["horizon"], end, of_params(params))
         self.pub = publisher(self, METRICS.name)
         # Join the lock-step only once the forecaster is matched: the community starts when it sees
         # all observation subscribers, and then no forecast of the run can pass this node by.

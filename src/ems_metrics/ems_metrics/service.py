@@ -47,6 +47,26 @@ class MetricsService:
             None  # (origin, next_origin) of the newest forecast
         )
         self.recent_actuals = collections.deque(maxlen=2 * self.horizon)  # (step, actual[B])
+        self._labels = self._export = None  # per absolute step (for_data)
+
+    @classmethod
+    def for_data(cls, horizon: int, end_step: int | None, data) -> "MetricsService":
+        """The service of a run on ``data`` (a CommunityData): the load-factor window of its
+        step, its calendar-month windows where the site asks for them, its export price; the
+        observations then need not carry them.
+        """
+        from .kpis import load_factor_window
+
+        labels = data.window_labels()
+        service = cls(
+            horizon,
+            end_step,
+            load_factor_window=load_factor_window(data.step_hours),
+            labelled_windows=labels is not None,
+            with_export_price=data.export_price_per_kwh is not None,
+        )
+        service._labels, service._export = labels, data.export_price_per_kwh
+        return service
 
     def on_observation(
         self,
@@ -66,6 +86,11 @@ class MetricsService:
         """
         # Every check before any state changes: a rejected observation leaves no trace.
         step = int(step)
+        if self._labels is not None and window_label is None and 0 < step <= len(self._labels):
+            window_label = self._labels[step - 1]
+        if self._export is not None and previous_export_price is None:
+            if 0 < step <= len(self._export):
+                previous_export_price = float(self._export[step - 1])
         if self.last_step is not None and step <= self.last_step:
             raise ValueError(
                 f"step: {step} is not after the last observation's {self.last_step} "

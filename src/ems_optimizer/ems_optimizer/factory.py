@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from ems_core import settings
 from ems_core.schedule import ReplanSchedule
+from ems_site.source import step_minutes
 
 from .fhc import FhcProblem
 from .planner import Planner
@@ -35,4 +36,5 @@ def make_planner(params: dict, n_buildings: int) -> Planner:
         cfg["adaptive_revision_kwh"],
         cfg["adaptive_max_v"],
         cfg["solve_budget_s"],
+        step_minutes(params) / 60.0,
     )

@@ -51,6 +51,7 @@ class OptimizerNode(Node):
         self.params = settings.declare(
             self,
             (
+                "site",
                 "start_step",
                 "v_f",
                 "v_o",

@@ -131,8 +131,12 @@ class Planner:
         adaptive_revision_kwh: float = 0.0,
         adaptive_max_v: int = 12,
         solve_budget_s: float = 0.0,
+        step_hours: float = 1.0,
     ):
         v_o = schedule.v_o
+        if not step_hours > 0:
+            raise ValueError(f"step_hours: must be > 0, got {step_hours}")
+        self.step_hours = float(step_hours)
         if solve_budget_s < 0:
             raise ValueError(f"solve_budget_s: must be >= 0 (0 = no budget), got {solve_budget_s}")
         if not 0.0 <= model_efficiency <= 1.0:
@@ -330,11 +334,13 @@ class Planner:
         )
         eta = np.repeat(eta[:, None], h, axis=1)
         spent, best = 0.0, None
+        # the LP is in kWh per step: a battery moves at most its rating x the step per step
+        rating = state.nominal_power_kw * self.step_hours
         for _ in range(1 + self.plant_iterations):
             solution = problem.solve(
                 soc0=state.soc_kwh,
                 capacity=state.capacity_kwh,
-                nominal_power=state.nominal_power_kw,
+                nominal_power=rating,
                 efficiency=eta,
                 forecast=scenarios,
                 weights=weights,
@@ -349,7 +355,7 @@ class Planner:
             best = solution
             if not self.plant_iterations:
                 break
-            plant_eta = one_way_efficiency(solution.energy_kwh, state.nominal_power_kw)
+            plant_eta = one_way_efficiency(solution.energy_kwh, rating)
             if np.max(np.abs(plant_eta - eta)) < 1e-9:
                 break
             eta = plant_eta

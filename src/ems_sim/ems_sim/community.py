@@ -85,6 +85,7 @@ class Community:
                 b.efficiency,
                 b.capacity_loss_coefficient,
                 b.loss_coefficient,
+                step_hours=data.step_hours,
             )
             for b in data.batteries
         ]
@@ -207,4 +208,31 @@ class Community:
             "price_per_kwh": np.repeat(d.price_per_kwh[rows], shape[1]),
             "carbon_kg_per_kwh": np.repeat(d.carbon_kg_per_kwh[rows], shape[1]),
         }
-        return pd.DataFrame(columns, columns=list(TIMESERIES_COLUMNS))
+        frame = pd.DataFrame(columns, columns=list(TIMESERIES_COLUMNS))
+        return self._site_columns(frame, rows, shape[1])
+
+    def _site_columns(self, frame, rows, n_buildings):
+        """A site's own columns after the standard ones, where the CityLearn phases have none:
+        ``time`` (the step's local start), ``step_minutes``, ``export_price_per_kwh``,
+        ``kpi_window`` (the calendar-month window label) and ``filled`` (a gap was filled).
+        """
+        d = self.data
+        plain = (
+            d.step_minutes == 60
+            and d.export_price_per_kwh is None
+            and d.window_labels() is None
+            and d.filled is None
+        )
+        if plain or d.timestamps is None:
+            return frame
+        local = d.local_times()[rows]
+        frame["time"] = np.repeat(local.strftime("%Y-%m-%dT%H:%M:%S%z").to_numpy(), n_buildings)
+        frame["step_minutes"] = d.step_minutes
+        if d.export_price_per_kwh is not None:
+            frame["export_price_per_kwh"] = np.repeat(d.export_price_per_kwh[rows], n_buildings)
+        labels = d.window_labels()
+        if labels is not None:
+            frame["kpi_window"] = np.repeat(labels[rows], n_buildings)
+        if d.filled is not None:
+            frame["filled"] = d.filled[rows].ravel()
+        return frame

@@ -216,6 +216,53 @@ class ImportedSite:
         """The site's CommunityData, through the site loader."""
         return assemble(self.spec, self.frames.__getitem__, buildings)
 
+    def days(self, first: int, n: int) -> "ImportedSite":
+        """Only days ``first`` .. ``first + n - 1`` of the site (counted from its first step)."""
+        start = None
+        frames = {}
+        for name, frame in self.frames.items():
+            column = "timestamp" if "timestamp" in frame else "issue_time"
+            times = pd.DatetimeIndex(frame[column])
+            if start is None:
+                start = times[0]
+            begin = start + pd.Timedelta(days=first)
+            keep = (times >= begin) & (times < begin + pd.Timedelta(days=n))
+            if not keep.any():
+                raise SiteError(f"--days: the site has no day {first} .. {first + n - 1}")
+            frames[name] = frame[keep].reset_index(drop=True)
+        return ImportedSite(self.spec, frames)
+
+    def at_step(self, minutes: int) -> "ImportedSite":
+        """The same site at a finer step: each hour's energy split evenly over its steps (its
+        power held), weather observations interpolated in time, prices and carbon held; the
+        weather forecasts stay as issued. CityLearn's data is hourly, so this is how it serves
+        a 15- or 30-minute site.
+        """
+        if minutes not in site_format.STEP_MINUTES or 60 % minutes or minutes > 60:
+            raise SiteError(f"--step-minutes: {minutes}; choose one of {site_format.STEP_MINUTES}")
+        k = 60 // minutes
+        if k == 1:
+            return self
+        frames = {}
+        for name, frame in self.frames.items():
+            if "timestamp" not in frame:
+                frames[name] = frame
+                continue
+            times = pd.DatetimeIndex(frame["timestamp"])
+            fine = pd.date_range(
+                times[0], times[-1] + pd.Timedelta(minutes=minutes * (k - 1)), freq=f"{minutes}min"
+            )
+            hourly = frame.set_index(times).drop(columns=["timestamp"])
+            held = hourly.reindex(fine, method="ffill")
+            if name == "weather.csv":
+                held = hourly.reindex(fine).interpolate(method="time").ffill()
+            for c in ("load_kwh", "pv_kwh"):
+                if c in held:
+                    held[c] = held[c] / k
+            frames[name] = held.rename_axis("timestamp").reset_index()
+        spec = dataclasses.replace(self.spec, step_minutes=minutes)
+        return ImportedSite(spec, frames)
+
 
 def read_dataset(
     folder,
@@ -389,6 +436,7 @@ def read_dataset(
         holidays=tuple(holidays),
         max_gap_steps=0,
         currency="USD",
+        kpi_windows="blocks",
         folder=folder,
     )
     return ImportedSite(spec, frames)

@@ -25,6 +25,8 @@ WEATHER_COLUMNS = WEATHER_VARIABLES + tuple(
     f"{v}_predicted_{h}h" for v in WEATHER_VARIABLES for h in PREDICTION_HOURS
 )
 EXOGENOUS_COLUMNS = WEATHER_COLUMNS + CALENDAR_COLUMNS
+KPI_WINDOWS = ("months", "blocks")
+"""Load-factor windows: calendar months in the site's zone, or CityLearn's 730-hour blocks."""
 
 
 class SiteError(ValueError):
@@ -61,6 +63,16 @@ class CommunityData:
     timestamps: pd.DatetimeIndex | None = None  # interval starts, tz-aware; None: unknown
     export_price_per_kwh: np.ndarray | None = None  # [T]; None: an export earns nothing
     filled: np.ndarray | None = None  # [T, B] True where a short gap was filled
+    kpi_windows: str = "blocks"  # load-factor windows: KPI_WINDOWS
+
+    def window_labels(self) -> np.ndarray | None:
+        """Each step's load-factor window label for ``kpi_windows = "months"`` (the local
+        calendar month), else None (CityLearn's 730-hour blocks from the run's first step).
+        """
+        if self.kpi_windows != "months" or self.timestamps is None:
+            return None
+        local = self.local_times()
+        return (local.year * 12 + local.month - 1).to_numpy(np.int64)
 
     @property
     def n_hours(self) -> int:

@@ -14,7 +14,7 @@ import zoneinfo
 
 import yaml
 
-from .data import SiteError
+from .data import KPI_WINDOWS, SiteError
 
 FORMAT = "ems-site/1"
 STEP_MINUTES = (5, 10, 15, 20, 30, 60)
@@ -82,6 +82,7 @@ class SiteSpec:
     holidays: tuple[str, ...] = ()
     max_gap_steps: int = 4
     currency: str = ""
+    kpi_windows: str = "months"
     folder: pathlib.Path = pathlib.Path(".")
 
     @property
@@ -222,6 +223,7 @@ SITE_KEYS = (
     "weather",
     "holidays",
     "max_gap_steps",
+    "kpi_windows",
     "devices",
 )
 
@@ -288,7 +290,11 @@ def parse(doc, folder: pathlib.Path) -> SiteSpec:
     max_gap = _get(doc, "max_gap_steps", [], int, 4)
     if max_gap < 0:
         raise SiteError("site.yaml: max_gap_steps: must be >= 0")
+    kpi_windows = _get(doc, "kpi_windows", [], str, "months")
+    if kpi_windows not in KPI_WINDOWS:
+        raise SiteError(f"site.yaml: kpi_windows: {kpi_windows!r}; choose one of {KPI_WINDOWS}")
     return SiteSpec(
+        kpi_windows=kpi_windows,
         name=_get(doc, "name", [], str),
         time_zone=time_zone,
         step_minutes=step,
@@ -368,5 +374,6 @@ def to_yaml(spec: SiteSpec) -> str:
         },
         "holidays": list(spec.holidays),
         "max_gap_steps": spec.max_gap_steps,
+        "kpi_windows": spec.kpi_windows,
     }
     return yaml.safe_dump(doc, sort_keys=False)

@@ -437,6 +437,7 @@ def assemble(
         timestamps=grid,
         export_price_per_kwh=export,
         filled=filled_mask if filled_mask.any() else None,
+        kpi_windows=spec.kpi_windows,
     )
 
 

@@ -23,6 +23,16 @@ def community_data(site="", phase="3", buildings=None) -> CommunityData:
     return load_phase(phase, buildings)
 
 
+def step_minutes(params) -> int:
+    """The control step of the run's data in minutes (a site's own; a phase's 60)."""
+    site = str(params.get("site", "") or "").strip()
+    if not site:
+        return 60
+    from .format import read
+
+    return read(site).step_minutes
+
+
 def of_params(params) -> CommunityData:
     """The data a run's settings (``site``, ``phase``, ``buildings``) name."""
     return community_data(
