@@ -1,7 +1,7 @@
 """How the closed-loop score grows with days of site history (global, site and blended models).
 
     source scripts/env.sh
-    EMS_MODEL_DIR=.venv/ems-models python benchmarks/bench_history.py            # ~25 min
+    EMS_MODEL_DIR=.venv/ems-models python benchmarks/bench_history.py            # ~30 min
     python benchmarks/bench_history.py --days 0 30 --test-days 7 --trees 20       # a quick look
 
 The site is one the global forecaster never saw: CityLearn 2020 climate zone 1, buildings 1-4,
@@ -318,12 +318,13 @@ def figure(results, path) -> None:
             if value is not None:
                 ax.axhline(value, color="k", ls=style, lw=1, label=ref.replace("_", " "))
         if key == "score":
-            ax.axhline(1.0, color="tab:red", lw=0.8, alpha=0.6, label="no battery (1.0)")
+            ax.axhline(1.0, color="tab:red", lw=0.8, alpha=0.6)
+            ax.text(x[-1], 0.995, "no battery", color="tab:red", ha="right", va="top", fontsize=8)
         ax.set_xticks(x, labels)
         ax.set_xlabel("days of site history before the test window")
         ax.set_title(title)
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
+    axes[1].legend(fontsize=8, loc="upper right")
     cfg = results["config"]
     fig.suptitle(
         f"{cfg['dataset']}, buildings {','.join(cfg['buildings'])}: last {cfg['test_days']} days; "

@@ -160,3 +160,38 @@ def test_an_hourly_model_is_refused_at_15_minutes(site, models, tmp_path, small_
     )
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert "steps per hour" in proc.stderr
+
+
+def test_an_hourly_site_blends_in_its_own_model_once_it_has_a_week(tmp_path, monkeypatch):
+    import yaml
+
+    from ems_forecaster.blend import blend_weight
+    from ems_forecaster.factory import blended_site_model
+
+    monkeypatch.setenv("EMS_MODEL_DIR", str(tmp_path / "models"))
+    for days in (6, 12):
+        site = tmp_path / f"cz1_{days}d"
+        ems(
+            "site",
+            "import-citylearn",
+            str(DATASET),
+            "--out",
+            str(site),
+            "--buildings",
+            "1,2",
+            "--price-per-kwh",
+            "0.25",
+            "--days",
+            f"150,{days}",
+        )
+        doc = yaml.safe_load((site / "site.yaml").read_text())
+        assert doc["forecaster"] == "global"  # CityLearn's buildings: the global model's kind
+        doc["forecaster"] = "blend"
+        (site / "site.yaml").write_text(yaml.safe_dump(doc))
+        params = {"site": str(site), "horizon": 24, "v_f": 1, "forecast": "point"}
+        model = blended_site_model(params, 24, 0, progress=False)
+        if days == 6:  # less than a week and the horizon: the global model serves alone
+            assert model is None
+        else:
+            assert model.steps_per_hour == 1 and model.n_leads == 24
+            assert 0.2 < blend_weight(days) < 0.3

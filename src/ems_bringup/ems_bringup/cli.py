@@ -686,7 +686,7 @@ def main(argv=None) -> int:
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--model", help="where to save it (default: the cache that `ems run` uses)")
     train.add_argument(
-        "--trees", type=int, help="LightGBM trees per lead (default: the model's, 600)"
+        "--trees", type=int, help="LightGBM trees per lead (default: 600; with --site 100)"
     )
     train.set_defaults(func=_train)
     _site_parser(sub)

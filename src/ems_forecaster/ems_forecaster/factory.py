@@ -5,7 +5,7 @@ from __future__ import annotations
 from ems_core.settings import (
     FORECAST_MODES,
 )  # the option names are the settings' (replay: `replay_bag`)
-from ems_site.source import step_minutes
+from ems_site.source import forecaster, step_minutes
 
 from .service import ForecastService
 
@@ -19,7 +19,8 @@ def uses_model(params: dict) -> bool:
 def prepare(params: dict, progress: bool = True) -> str:
     """Train the model (and fit the residual library) a config needs, once, cached.
 
-    Returns its path, or '' when the config needs no model.
+    Returns its path; '' when the config needs no model, or when the cached default model serves
+    blended with the site's own (docs/site-format.md, ``forecaster: blend``).
     """
     if not uses_model(params):
         return ""
@@ -30,6 +31,8 @@ def prepare(params: dict, progress: bool = True) -> str:
     given = params.get("model_path") or None
     if not given and step_minutes(params) != 60:  # no global model at this step: the site's own
         return str(site_model(params, n_leads, seed, progress))
+    if not given and forecaster(params) == "blend":  # trained now, before any node starts
+        blended_site_model(params, n_leads, seed, progress)
     path = store.model_path(n_leads, seed, given)
     model = store.load_or_train(n_leads, seed, given, progress)
     if (
@@ -39,7 +42,7 @@ def prepare(params: dict, progress: bool = True) -> str:
         from .scenarios import load_or_fit_library
 
         load_or_fit_library(model, path, progress)
-    return str(path)
+    return "" if not given and forecaster(params) == "blend" else str(path)
 
 
 def site_model(params: dict, n_leads: int, seed: int, progress: bool = True):
@@ -55,6 +58,18 @@ def site_model(params: dict, n_leads: int, seed: int, progress: bool = True):
         path.parent.mkdir(parents=True, exist_ok=True)
         train_on_site(data, n_leads, seed, path, progress)
     return path
+
+
+def blended_site_model(params: dict, n_leads: int, seed: int, progress: bool = True):
+    """The site's own model to blend with the global one, or None while its history is shorter
+    than a week and the horizon (the global model then serves alone).
+    """
+    from . import store
+
+    try:
+        return store.load(site_model(params, n_leads, seed, progress), n_leads)
+    except ValueError:  # train_on_site: too little history yet
+        return None
 
 
 def make_forecast_service(params: dict, progress: bool = True):
@@ -106,24 +121,31 @@ def make_forecast_service(params: dict, progress: bool = True):
 
     given = params.get("model_path") or None
     model = store.load_or_train(n_leads, seed, given, progress)  # as `prepare`: cached
-    forecaster = OnlineForecaster(model, steps_per_hour=60 // step_minutes(params))
+    library_model = model
+    if not given and forecaster(params) == "blend":
+        from .blend import BlendedModel
+
+        model = BlendedModel(model, blended_site_model(params, n_leads, seed, progress))
+    online = OnlineForecaster(model, steps_per_hour=60 // step_minutes(params))
     if mode == "point":
         return ForecastService(
-            forecaster, v_f, horizon, first_step, "lgbm+linear/point", revision_blend=blend
+            online, v_f, horizon, first_step, "lgbm+linear/point", revision_blend=blend
         )
     library = None
     if generator_name == "residual_trajectories":
         from .scenarios import load_or_fit_library
 
-        library = load_or_fit_library(model, store.model_path(n_leads, seed, given), progress)
+        library = load_or_fit_library(
+            library_model, store.model_path(n_leads, seed, given), progress
+        )
     generator = make_generator(generator_name, n_scenarios, seed, library)
     return ForecastService(
-        forecaster,
+        online,
         v_f,
         horizon,
         first_step,
         f"lgbm+linear/{generator_name}",
         generator,
-        forecaster.level if library is not None else None,
+        online.level if library is not None else None,
         blend,
     )

@@ -23,7 +23,11 @@ def train_from_phase(
     given.
     """
     data = load_phase(phase, buildings)
-    model = NetLoadForecaster(n_leads, seed=seed, **model_options)
+    return _fit_all(NetLoadForecaster(n_leads, seed=seed, **model_options), data, path, progress)
+
+
+def _fit_all(model: NetLoadForecaster, data, path, progress: bool) -> NetLoadForecaster:
+    """Fit ``model`` on every step of ``data``; save it to ``path`` if given."""
     model.fit(
         data.non_shiftable_load_kwh,
         data.solar_generation_kwh,
@@ -73,6 +77,11 @@ def evaluate(
     }
 
 
+SITE_TREES = 100
+"""LightGBM trees per lead of a site's own model: training time grows with leads x steps (96 leads
+at 15 minutes), and a site's history is short beside the 600 trees of the global model's year."""
+
+
 def train_on_site(
     data,
     n_leads: int,
@@ -89,6 +98,7 @@ def train_on_site(
     and saved to ``path``, is then fitted on the whole history. Returns (model, report).
     """
     s = data.steps_per_hour
+    model_options.setdefault("n_estimators", SITE_TREES)
     model = NetLoadForecaster(n_leads, seed=seed, steps_per_hour=s, **model_options)
     need = model.window + n_leads
     if data.n_steps < need:
@@ -126,16 +136,4 @@ def train_on_site(
             validation_mae=float(np.abs(forecast - actual).mean()),
             validation_mae_same_time_yesterday=float(np.abs(naive - actual).mean()),
         )
-    model.fit(
-        data.non_shiftable_load_kwh,
-        data.solar_generation_kwh,
-        data.exogenous,
-        EXOGENOUS_COLUMNS,
-        progress=progress,
-        training=describe(data),
-    )
-    if path is not None:
-        from . import store
-
-        store.save(model, path)
-    return model, report
+    return _fit_all(model, data, path, progress), report

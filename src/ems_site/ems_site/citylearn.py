@@ -437,6 +437,7 @@ def read_dataset(
         max_gap_steps=0,
         currency="USD",
         kpi_windows="blocks",
+        forecaster="global",
         folder=folder,
     )
     return ImportedSite(spec, frames)

@@ -20,6 +20,9 @@ FORMAT = "ems-site/1"
 STEP_MINUTES = (5, 10, 15, 20, 30, 60)
 """Control steps a site may declare: they divide an hour, so hours and days are whole steps."""
 TARIFF_KINDS = ("flat", "time_of_use", "series")
+FORECASTERS = ("blend", "global")
+"""blend: the global model blended with one trained on the site's history (at 60-minute steps);
+global: the global model alone (the CityLearn datasets, whose buildings it was trained on)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,6 +86,7 @@ class SiteSpec:
     max_gap_steps: int = 4
     currency: str = ""
     kpi_windows: str = "months"
+    forecaster: str = "blend"
     folder: pathlib.Path = pathlib.Path(".")
 
     @property
@@ -224,6 +228,7 @@ SITE_KEYS = (
     "holidays",
     "max_gap_steps",
     "kpi_windows",
+    "forecaster",
     "devices",
 )
 
@@ -293,7 +298,11 @@ def parse(doc, folder: pathlib.Path) -> SiteSpec:
     kpi_windows = _get(doc, "kpi_windows", [], str, "months")
     if kpi_windows not in KPI_WINDOWS:
         raise SiteError(f"site.yaml: kpi_windows: {kpi_windows!r}; choose one of {KPI_WINDOWS}")
+    forecaster = _get(doc, "forecaster", [], str, "blend")
+    if forecaster not in FORECASTERS:
+        raise SiteError(f"site.yaml: forecaster: {forecaster!r}; choose one of {FORECASTERS}")
     return SiteSpec(
+        forecaster=forecaster,
         kpi_windows=kpi_windows,
         name=_get(doc, "name", [], str),
         time_zone=time_zone,
@@ -375,5 +384,6 @@ def to_yaml(spec: SiteSpec) -> str:
         "holidays": list(spec.holidays),
         "max_gap_steps": spec.max_gap_steps,
         "kpi_windows": spec.kpi_windows,
+        "forecaster": spec.forecaster,
     }
     return yaml.safe_dump(doc, sort_keys=False)

@@ -33,6 +33,16 @@ def step_minutes(params) -> int:
     return read(site).step_minutes
 
 
+def forecaster(params) -> str:
+    """Which model forecasts the run's data: "global", or "blend" (docs/site-format.md)."""
+    site = str(params.get("site", "") or "").strip()
+    if not site:
+        return "global"
+    from .format import read
+
+    return read(site).forecaster
+
+
 def of_params(params) -> CommunityData:
     """The data a run's settings (``site``, ``phase``, ``buildings``) name."""
     return community_data(
