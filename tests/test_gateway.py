@@ -494,14 +494,15 @@ def test_envelope_and_watchdog_against_a_rogue_planner(tmp_path):
     obs = got["/ems/observation"]
     socs = np.array([o.soc_kwh[0] for o in obs])
     cap = obs[0].capacity_kwh[0]
-    assert socs.max() <= 0.9 * cap + 0.02 and socs.min() >= 0.1 * cap - 0.02, socs
+    # a control tick a loaded machine delays by 10 ms lets 5 kW run 0.01 simulated hours more
+    # (1-second hours): 0.05 kWh; without the envelope the rogue would reach 0.64 kWh past
+    slack = 0.05
+    assert socs.max() <= 0.9 * cap + slack and socs.min() >= 0.1 * cap - slack, socs
     assert (
         socs.max() >= 0.85 * cap and socs.min() <= 0.2 * cap
     )  # the rogue pushed it to both bounds
     lookahead_h = 2 * 0.1 / period  # two control ticks
-    late = (
-        0.02  # kWh a tick delayed by a loaded machine may overshoot by (as the observations above)
-    )
+    late = slack  # kWh a tick delayed by a loaded machine may overshoot by (as above)
     for e in events:
         if e.kind == "soc_max":
             assert e.soc_kwh + max(e.setpoint_kw, 0.0) * lookahead_h <= 0.9 * cap + late
