@@ -3,12 +3,13 @@
 /**:
   ros__parameters:
     use_sim_time: false        # the gateway publishes no /clock: wall-clock time
-    phase: "3"                 # site data the gateway uses (only forecast=perfect reads it here)
-    buildings: "11"            # the site's buildings, as in site.yaml
+    site: "/etc/ems/site"      # the same site folder as the gateway's (step, calendar, history)
+    phase: "3"                 # without a site: a CityLearn phase's data
+    buildings: ""              # "" = every building of the site; else ids as in devices.yaml
     start_step: 0              # <= the first hour the gateway publishes (revisions count from here)
-    v_f: 1                     # forecast revision period [h]
-    v_o: 1                     # re-optimisation period [h]
-    horizon: 24                # optimiser horizon H [h]; <= the gateway's price horizon
+    v_f: 1                     # forecast revision period [steps]
+    v_o: 1                     # re-optimisation period [steps]
+    horizon: 24                # optimiser horizon H [steps, or e.g. "24h"]; <= the gateway's price horizon
     forecast: "point"          # point | scenarios (perfect needs the future: simulation only)
     generator: "residual_trajectories"
     n_scenarios: 75

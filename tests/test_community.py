@@ -15,7 +15,7 @@ def phase3():
 
 def test_dataset_phase3(phase3):
     assert phase3.building_ids == tuple(f"Building_{i}" for i in range(11, 18))
-    assert phase3.n_hours == 8760
+    assert phase3.n_steps == 8760
     assert all(b.capacity_kwh == 6.4 and b.nominal_power_kw == 5.0 for b in phase3.batteries)
     assert np.all(phase3.solar_generation_kwh >= 0)
 

@@ -53,7 +53,7 @@ def executable(package: str, name: str) -> str:
 class SimSite:
     """The sim_device process: start, freeze, kill, restart on the same port, inject faults."""
 
-    def __init__(self, tmp, epoch, period, soc0=3.2, substeps=20):
+    def __init__(self, tmp, epoch, period, soc0=3.2, substeps=20, start=True):
         self.tmp, self.port = tmp, free_port()
         self.args = [
             executable("ems_gateway", "sim_device"),
@@ -74,7 +74,8 @@ class SimSite:
         ]
         self.log = open(tmp / "sim_device.log", "a")
         self.proc = None
-        self.start()
+        if start:
+            self.start()
 
     def start(self):
         self.proc = subprocess.Popen(
@@ -122,12 +123,12 @@ class SimSite:
                             "meter": {
                                 **dev,
                                 "unit_id": 1,
-                                "register_map": os.path.abspath(f"{CONFIG}/sunspec_meter.yaml"),
+                                "register_map": os.path.abspath(f"{CONFIG}/vendor_meter.yaml"),
                             },
                             "battery": {
                                 **dev,
                                 "unit_id": 2,
-                                "register_map": os.path.abspath(f"{CONFIG}/sunspec_battery.yaml"),
+                                "register_map": os.path.abspath(f"{CONFIG}/vendor_battery.yaml"),
                                 "max_charge_kw": max_kw,
                                 "max_discharge_kw": max_kw,
                                 "efficiency": 0.9,
@@ -198,13 +199,20 @@ def gateway_params(site_file, bag, epoch, period, hours, **extra):
 
 
 def read_bag(*bags):
-    from ems_msgs.msg import BatteryPlan, CommunityObservation, GatewayEvent, ScenarioForecast
+    from ems_msgs.msg import (
+        BatteryPlan,
+        CommunityObservation,
+        GatewayEvent,
+        MetricsReport,
+        ScenarioForecast,
+    )
 
     types = {
         "/ems/observation": CommunityObservation,
         "/ems/plan": BatteryPlan,
         "/ems/forecast": ScenarioForecast,
         "/ems/gateway/event": GatewayEvent,
+        "/ems/metrics": MetricsReport,
     }
     out = {t: [] for t in types}
     for bag in bags:
@@ -229,7 +237,7 @@ def test_device_client_reads_rejects_and_backs_off(tmp_path):
         battery = ModbusDevice(
             "b",
             Endpoint("127.0.0.1", site.port, 2),
-            load_register_map(f"{CONFIG}/sunspec_battery.yaml"),
+            load_register_map(f"{CONFIG}/vendor_battery.yaml"),
             timeout_s=0.3,
             backoff_min_s=0.5,
             backoff_max_s=2.0,
@@ -237,7 +245,7 @@ def test_device_client_reads_rejects_and_backs_off(tmp_path):
         meter = ModbusDevice(
             "m",
             Endpoint("127.0.0.1", site.port, 1),
-            load_register_map(f"{CONFIG}/sunspec_meter.yaml"),
+            load_register_map(f"{CONFIG}/vendor_meter.yaml"),
         )
         b = battery.read()
         assert (
@@ -247,7 +255,7 @@ def test_device_client_reads_rejects_and_backs_off(tmp_path):
         )
         battery.write_role(
             "setpoint", -2.5
-        )  # discharge: the device's WSet holds +2500 W (its sign convention)
+        )  # discharge: the device's PSet holds +2500 W (its sign convention)
         assert battery.read()["setpoint"] == -2.5
         time.sleep(0.3)
         assert battery.read()["power"] == pytest.approx(-2.5, abs=0.01)
@@ -264,7 +272,7 @@ def test_device_client_reads_rejects_and_backs_off(tmp_path):
         with pytest.raises(DeviceError, match="SoC: 250 % outside") as exc:
             battery.read()
         assert exc.value.kind == "garbage"
-        with pytest.raises(DeviceError, match="TotWh_SF .*not implemented") as exc:
+        with pytest.raises(DeviceError, match="Wh_SF .*not implemented") as exc:
             meter.read()
         with pytest.raises(DeviceError, match="Modbus exception 4") as exc:
             battery.write_role("setpoint", 0.0)
@@ -520,7 +528,11 @@ def test_bad_site_file_stops_the_gateway_naming_the_field(tmp_path):
     site = tmp_path / "site.yaml"
     site.write_text(
         yaml.safe_dump(
-            {"buildings": [{"id": "Building_11", "meter": {"host": "127.0.0.1", "port": 0}}]}
+            {
+                "buildings": [
+                    {"id": "Building_11", "meter": {"host": "127.0.0.1", "port": 0, "unit_id": 1}}
+                ]
+            }
         )
     )
     params = tmp_path / "params.yaml"

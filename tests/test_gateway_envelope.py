@@ -203,10 +203,10 @@ def test_bad_plans_are_rejected_by_field(args, needle):
 
 # -- register maps -------------------------------------------------------------------------------
 def test_example_maps_load_and_round_trip():
-    battery = load_register_map(CONFIG / "sunspec_battery.yaml")
-    meter = load_register_map(CONFIG / "sunspec_meter.yaml")
+    battery = load_register_map(CONFIG / "vendor_battery.yaml")
+    meter = load_register_map(CONFIG / "vendor_meter.yaml")
     assert battery.model == "battery" and meter.model == "meter"
-    assert battery.blocks() == [(40072, 15)]
+    assert battery.blocks() == [(40072, 17)]
     assert meter.blocks() == [
         (40087, 2),
         (40091, 1),
@@ -216,7 +216,7 @@ def test_example_maps_load_and_round_trip():
         (40200, 5),
     ]
     words = {}
-    sf = {"W_SF": 0, "SoC_SF": -1, "Wh_SF": 0, "WHRtg_SF": 0}
+    sf = {"W_SF": 0, "SoC_SF": -1, "Wh_SF": 0, "Cap_SF": 0, "SoH_SF": -2, "Rte_SF": 1}
     for name, value in sf.items():
         words[battery.registers[name].address] = value & 0xFFFF
     values = {
@@ -241,7 +241,7 @@ def test_example_maps_load_and_round_trip():
         "discharge_energy"
     ] == pytest.approx(70.0)
     assert (
-        words[battery.registers["WSet"].address] == 0xFFFF & -1200
+        words[battery.registers["PSet"].address] == 0xFFFF & -1200
     )  # the device counts discharge as +
 
 
@@ -293,8 +293,8 @@ def test_decoding_any_words_returns_a_checked_value_or_names_the_register(kind, 
     ],
 )
 def test_garbage_registers_are_named(words, needle):
-    battery = load_register_map(CONFIG / "sunspec_battery.yaml")
-    image = {a: 0 for a in range(40072, 40087)}
+    battery = load_register_map(CONFIG / "vendor_battery.yaml")
+    image = {a: 0 for a in range(40072, 40089)}
     image[40085] = 0xFFFF  # SoC_SF = -1
     image.update(words)
     with pytest.raises(
@@ -323,15 +323,15 @@ def test_garbage_registers_are_named(words, needle):
         ),
         (
             lambda d: d["registers"]["SoC"].update(address=40074),
-            "registers.WDisChaRteMax.address: 40074 overlaps SoC",
+            "registers.SoC.address: 40074 overlaps DisChaRteMax",
         ),
         (
             lambda d: d["registers"]["SoC"].update(colour="red"),
             "registers.SoC.colour: unknown field",
         ),
         (
-            lambda d: d["registers"]["WSet"].update(access="r"),
-            "registers.WSet.access: the setpoint register must be rw",
+            lambda d: d["registers"]["PSet"].update(access="r"),
+            "registers.PSet.access: the setpoint register must be rw",
         ),
         (lambda d: d["registers"].pop("WhCha"), "no register with role charge_energy"),
         (lambda d: d["registers"]["SoH"].update(role="soc"), "'soc' already given to SoC"),
@@ -340,7 +340,7 @@ def test_garbage_registers_are_named(words, needle):
 def test_register_map_errors_name_the_field(edit, needle):
     import yaml
 
-    doc = yaml.safe_load((CONFIG / "sunspec_battery.yaml").read_text())
+    doc = yaml.safe_load((CONFIG / "vendor_battery.yaml").read_text())
     edit(doc)
     with pytest.raises(RegisterMapError, match=needle.replace("(", "\\(")):
         parse_register_map(doc, "test.yaml")
@@ -357,7 +357,7 @@ def test_site_file_errors_name_the_field(tmp_path):
                     "host": "h",
                     "port": 502,
                     "unit_id": 1,
-                    "register_map": str(CONFIG / "sunspec_meter.yaml"),
+                    "register_map": str(CONFIG / "vendor_meter.yaml"),
                 },
                 "battery": {
                     "host": "h",
@@ -365,7 +365,7 @@ def test_site_file_errors_name_the_field(tmp_path):
                     "unit_id": 2,
                     "max_charge_kw": 5.0,
                     "max_discharge_kw": 5.0,
-                    "register_map": str(CONFIG / "sunspec_battery.yaml"),
+                    "register_map": str(CONFIG / "vendor_battery.yaml"),
                 },
             }
         ]
@@ -381,7 +381,7 @@ def test_site_file_errors_name_the_field(tmp_path):
         ),
         (
             lambda d: d["buildings"][0]["meter"].update(
-                register_map=str(CONFIG / "sunspec_battery.yaml")
+                register_map=str(CONFIG / "vendor_battery.yaml")
             ),
             "is a battery map, not a meter map",
         ),
@@ -392,7 +392,9 @@ def test_site_file_errors_name_the_field(tmp_path):
         path.write_text(yaml.safe_dump(doc))
         with pytest.raises(SiteConfigError, match=needle.replace("[", "\\[").replace("]", "\\]")):
             load_site(path)
-    assert load_site(CONFIG / "site.yaml")[0].building_id == "Building_11"  # the shipped example
+    assert (
+        load_site(CONFIG / "devices.yaml")[0].building_id == "Building_11"
+    )  # the shipped example
 
 
 # -- hourly metering -----------------------------------------------------------------------------

@@ -63,7 +63,7 @@ class Probe:
         self.device = ModbusDevice(
             "probe",
             Endpoint("127.0.0.1", port, 2),
-            load_register_map(f"{CONFIG}/sunspec_battery.yaml"),
+            load_register_map(f"{CONFIG}/vendor_battery.yaml"),
         )
 
     def setpoint(self) -> float:

@@ -34,6 +34,7 @@ PYTHON = {  # import name -> rosdep key
     "mcap": "python3-mcap-pip",
     "rosbags": "python3-rosbags-pip",
     "pymodbus": "python3-pymodbus",
+    "sunspec2": "python3-pysunspec2-pip",
     "foxglove": "python3-foxglove-sdk-pip",
     "websocket": "python3-websocket",
     "requests": "python3-requests",

@@ -130,7 +130,7 @@ def test_library_is_cross_fitted_one_building_out(tmp_path, two_lead_library):
     in-sample buildings only."""
     lib = two_lead_library
     data = load_phase("1")
-    assert lib.residuals.shape == (data.n_hours - 168 - 1, 5, 2)
+    assert lib.residuals.shape == (data.n_steps - 168 - 1, 5, 2)
     others = [b for b in data.building_ids if b != "Building_3"]
     fold = train_from_phase("1", others, n_leads=2, seed=0, progress=False, **SMALL)
     k = data.building_ids.index("Building_3")

@@ -192,9 +192,9 @@ def test_a_15_minute_site_loads_on_its_grid(tmp_path):
     assert data.export_price_per_kwh is not None and data.filled is None
 
 
-def test_time_of_use_prices_by_hand():
+def test_time_of_use_prices_by_hand(tmp_path):
     spec = site_format.parse(
-        yaml.safe_load((make_site(pathlib.Path("/tmp/_unused_tou")) / "site.yaml").read_text()),
+        yaml.safe_load((make_site(tmp_path / "tou") / "site.yaml").read_text()),
         pathlib.Path("."),
     )
     grid = pd.DatetimeIndex(

@@ -14,6 +14,7 @@
   <exec_depend>python3-dask</exec_depend>
   <exec_depend>ems_core</exec_depend>
   <exec_depend>ems_site</exec_depend>
+  <exec_depend>ems_gateway</exec_depend>
   <exec_depend>python3-foxglove-sdk-pip</exec_depend>
   <exec_depend>launch</exec_depend>
   <exec_depend>launch_ros</exec_depend>

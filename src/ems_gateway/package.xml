@@ -11,11 +11,14 @@
   <exec_depend>ems_msgs</exec_depend>
   <exec_depend>ems_sim</exec_depend>
   <exec_depend>python3-pymodbus</exec_depend>
+  <exec_depend>python3-pysunspec2-pip</exec_depend>
+  <exec_depend>python3-serial</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>ament_index_python</exec_depend>
   <exec_depend>ems_core</exec_depend>
   <exec_depend>ems_site</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
+  <exec_depend>python3-pandas</exec_depend>
   <export>
     <build_type>ament_python</build_type>
   </export>

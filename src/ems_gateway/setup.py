@@ -22,6 +22,8 @@ setup(
             "gateway_node = ems_gateway.gateway_node:main",
             "sim_device = ems_gateway.sim_device:main",
             "gateway_lifecycle = ems_gateway.gateway_lifecycle:main",
+            "sunspec_sim = ems_gateway.sunspec_sim:main",
+            "commission = ems_gateway.commission:main",
         ]
     },
 )

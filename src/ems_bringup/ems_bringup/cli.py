@@ -323,9 +323,10 @@ def _report(args) -> int:
         from .outputs import KPI_KEYS, forecast_summary
 
         try:
-            final = metrics_from_bag(bag)["final"]
+            data = _site_data(args)
+            final = metrics_from_bag(bag, data)["final"]
             ts, result = (
-                timeseries_from_bag(bag),
+                timeseries_from_bag(bag, data),
                 {"kpis": {k: final[k] for k in KPI_KEYS}, "forecast": forecast_summary(final)},
             )
         except ValueError as exc:  # the bag lacks what the figures need
@@ -345,6 +346,22 @@ def _report(args) -> int:
     return 0
 
 
+def _gateway(args) -> int:
+    """``ems gateway scan|read|test-write``: the commissioning tool (ems_gateway.commission)."""
+    from ems_gateway.commission import main as commission
+
+    return commission(args.args)
+
+
+def _site_data(args):
+    """``--site``: the site's CommunityData (its windows, export price, local time), else None."""
+    if not getattr(args, "site", None):
+        return None
+    from ems_site.source import community_data
+
+    return community_data(args.site)
+
+
 def _metrics(args) -> int:
     """Recompute every metric and KPI from a bag alone: metrics.json, daily.csv, daily.png."""
     from ems_sim.bag import open_bag_folder
@@ -354,7 +371,7 @@ def _metrics(args) -> int:
     bag = open_bag_folder(args.bag)
     out = _output_dir(args.out if args.out else bag.parent / "offline")
     try:
-        res = metrics_from_bag(bag)
+        res = metrics_from_bag(bag, _site_data(args))
     except ValueError as exc:  # the bag lacks what the metrics need
         raise CliError(str(exc)) from None
     out.mkdir(parents=True, exist_ok=True)
@@ -624,6 +641,9 @@ def main(argv=None) -> int:
         "--hours", help="comma-separated forecast origins for the fan chart (default: every 12 h)"
     )
     report.add_argument("--out", help="folder for the figures (default: the run folder)")
+    report.add_argument(
+        "--site", help="a bag alone: the site it ran on (local time, export price, windows)"
+    )
     report.set_defaults(func=_report)
     metrics = sub.add_parser(
         "metrics", help="recompute every metric and KPI offline from a bag (with a daily table)"
@@ -631,6 +651,9 @@ def main(argv=None) -> int:
     metrics.add_argument("bag")
     metrics.add_argument(
         "--out", help="folder for metrics.json, daily.csv, daily.png (default: beside the bag)"
+    )
+    metrics.add_argument(
+        "--site", help="the site the bag ran on (its KPI windows and export price)"
     )
     metrics.set_defaults(func=_metrics)
     replay = sub.add_parser(
@@ -709,6 +732,13 @@ def main(argv=None) -> int:
 
 
 def _site_parser(sub) -> None:
+    gateway = sub.add_parser(
+        "gateway",
+        help="commission a device: scan its SunSpec models, read it, test-write a setpoint",
+        add_help=False,
+    )
+    gateway.add_argument("args", nargs=argparse.REMAINDER, help="scan|read|test-write ...")
+    gateway.set_defaults(func=_gateway)
     site = sub.add_parser("site", help="site folders: import a CityLearn dataset, check a site")
     verbs = site.add_subparsers(dest="site_verb", required=True)
     imp = verbs.add_parser(

@@ -136,7 +136,7 @@ def validate(cfg: dict) -> None:
         )
     if (
         cfg["start_step"] < 0
-        or cfg["start_step"] + cfg["hours"] > data.n_hours
+        or cfg["start_step"] + cfg["hours"] > data.n_steps
         or cfg["hours"] < 2
     ):
         raise ConfigError(

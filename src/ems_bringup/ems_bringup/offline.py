@@ -36,17 +36,24 @@ def run_horizon(bag) -> int:
     raise ValueError(f"bag: {bag} has no /ems/forecast message: cannot tell the horizon")
 
 
-def metrics_from_bag(bag: str | pathlib.Path) -> dict:
+def metrics_from_bag(bag: str | pathlib.Path, data=None) -> dict:
     """{"final": offline metrics, "online": the last report on /ems/metrics, "daily": DataFrame}.
 
-    daily: per day of observed hours, that day's own KPIs (normalised by the same day without
-    batteries) and the cumulative score and MAE at the day's end.
+    daily: per day of observed steps, that day's own KPIs (normalised by the same day without
+    batteries) and the cumulative score and MAE at the day's end. ``data``: the site's
+    CommunityData, for its load-factor windows and export price (as the metrics node has them).
     """
     bag = pathlib.Path(bag)
     observations = [msg for topic, msg in _messages(bag) if topic == "/ems/observation"]
     if not observations:
         raise ValueError(f"bag: {bag} has no /ems/observation message")
-    service = MetricsService(run_horizon(bag), end_step=int(observations[-1].step))
+    horizon, end = run_horizon(bag), int(observations[-1].step)
+    service = (
+        MetricsService(horizon, end_step=end)
+        if data is None
+        else MetricsService.for_data(horizon, end, data)
+    )
+    per_day = DAY if data is None else DAY * data.steps_per_hour
     online, online_step, rows = {}, -1, []
     day_kpis, day_start = KpiTracker(), None
     for topic, msg in _messages(bag):
@@ -71,7 +78,7 @@ def metrics_from_bag(bag: str | pathlib.Path) -> dict:
                 msg.previous_price_per_kwh,
                 msg.previous_carbon_kg_per_kwh,
             )
-            if (hour + 1 - day_start) % DAY == 0 or msg.done:
+            if (hour + 1 - day_start) % per_day == 0 or msg.done:
                 rows.append(
                     {
                         "day": len(rows),
@@ -95,9 +102,10 @@ def metrics_from_bag(bag: str | pathlib.Path) -> dict:
     }
 
 
-def timeseries_from_bag(bag: str | pathlib.Path) -> pd.DataFrame:
-    """The run's timeseries.csv rebuilt from the observations (hour k-1 in observation k). What the
-    optimiser requested is not in the bag: ``requested_energy_kwh`` is the energy applied.
+def timeseries_from_bag(bag: str | pathlib.Path, data=None) -> pd.DataFrame:
+    """The run's timeseries.csv rebuilt from the observations (step k-1 in observation k). What
+    the optimiser requested is not in the bag: ``requested_energy_kwh`` is the energy applied.
+    ``data``: the site's CommunityData, for its own columns (local time, export price, windows).
     """
     rows = []
     for topic, msg in _messages(bag):
@@ -122,8 +130,18 @@ def timeseries_from_bag(bag: str | pathlib.Path) -> pd.DataFrame:
                 }
             )
     if not rows:
-        raise ValueError(f"bag: {bag} has no observations after the first hour")
-    return pd.DataFrame(rows)
+        raise ValueError(f"bag: {bag} has no observations after the first step")
+    frame = pd.DataFrame(rows)
+    if data is None:
+        return frame
+    steps = frame["step"].to_numpy()
+    if steps.max() >= data.n_steps:
+        raise ValueError(
+            f"bag: {bag} runs to step {steps.max()}, past the site data's {data.n_steps} steps"
+        )
+    from ems_sim.community import add_site_columns
+
+    return add_site_columns(data, frame, steps)
 
 
 def point_forecasts(bag: str | pathlib.Path) -> dict[int, np.ndarray]:

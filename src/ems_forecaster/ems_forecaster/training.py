@@ -47,7 +47,7 @@ def describe(data) -> dict:
     """What a model was fitted on, as its file records it (a cached model is current for it
     only).
     """
-    return {"phase": data.phase, "buildings": list(data.building_ids), "hours": int(data.n_hours)}
+    return {"phase": data.phase, "buildings": list(data.building_ids), "hours": int(data.n_steps)}
 
 
 def evaluate(

@@ -1,15 +1,17 @@
-# The gateway node on a site (wall-clock time, one control period = one hour).
+# The gateway node on a site (wall-clock time, one control period = one step of the site).
 # The forecaster and optimiser on the planner host take the same phase/horizon/v_f/v_o keys from
 # src/ems_bringup/config/params.yaml, with use_sim_time false.
 /**:
   ros__parameters:
-    site_file: "/etc/ems/site.yaml"  # meters, batteries and register maps
-    phase: "3"                  # site data: CityLearn 2022 phase (tariff, carbon, weather, calendar)
-    horizon: 24                 # hours of tariff and carbon in each observation (>= the optimiser's H)
-    period_s: 3600.0            # one control period (an hour) [s wall]; 1-3 s in accelerated tests
+    site: "/etc/ems/site"       # the site folder (site.yaml: step, time zone, tariff, carbon, weather, devices)
+    site_file: ""               # the device file (meters, batteries, register maps); "" = site.yaml's devices
+    phase: "3"                  # without a site: a CityLearn 2022 phase's data
+    horizon: 24                 # steps of tariff and carbon in each observation (>= the optimiser's H)
+    period_s: 0.0               # one control period [s wall]; 0 = the site's step; 0.1-3 s in accelerated tests
     control_period_s: 1.0       # read the batteries, apply the envelope, write setpoints [s]
-    epoch_s: 0.0                # wall time (unix s) at which hour epoch_step starts; 0 = start of this UTC year
-    epoch_step: 0               # so that, by default, step = hour of the year
+    epoch_s: 0.0                # wall time (unix s) at which step epoch_step starts; 0 = the site's first
+                                # timestamp (without a site: the start of this UTC year)
+    epoch_step: 0               # so that, by default, step = steps since the site's data begin
     run_hours: 0                # stop after this many hour boundaries; 0 = run until stopped
     soc_min_frac: 0.1           # SOC kept inside [soc_min_frac, soc_max_frac] x capacity (measured SOC)
     soc_max_frac: 0.9

@@ -48,6 +48,7 @@ class EventKind(str, enum.Enum):
     STALE_DATA = "stale_data"
     STATUS = "status"
     SAFE_SHUTDOWN = "safe_shutdown"
+    PROVIDER_FALLBACK = "provider_fallback"  # a live price/weather service failed: who serves
 
 
 FAULT_EVENT = {
@@ -99,9 +100,11 @@ class ControlConfig:
     ramp_kw_per_s: float = 1.0
     watchdog_timeout_s: float = 900.0
     safe_kw: float = 0.0
+    step_hours: float = 1.0  # the data hours one step lasts (the site's control step)
 
     def __post_init__(self):
         for name, key in (
+            ("step_hours", "step_hours"),
             ("period_s", "period_s"),
             ("tick_s", "control_period_s"),
             ("watchdog_timeout_s", "watchdog_timeout_s"),
@@ -120,8 +123,8 @@ class ControlConfig:
 
     @property
     def lookahead_h(self) -> float:
-        """The SOC projection: two control ticks, in hours."""
-        return 2.0 * self.tick_s / self.period_s
+        """The SOC projection: two control ticks, in data hours."""
+        return 2.0 * self.tick_s / self.period_s * self.step_hours
 
 
 @dataclasses.dataclass(frozen=True)
@@ -281,7 +284,8 @@ class Controller:
         writes, events = [], []
         for i, (battery, reading) in enumerate(zip(self.batteries, batteries)):
             if found.energy_kwh is not None:
-                self.requested[i] = found.energy_kwh[i]  # kWh over one hour = mean kW
+                # the step's energy as its mean power
+                self.requested[i] = found.energy_kwh[i] / cfg.step_hours
             elif watchdog is None:
                 self.requested[i] = self.setpoint[i]  # no plan for now yet: hold (watchdog)
             else:

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import datetime
 import functools
+import json
 import pathlib
 import sys
 import threading
@@ -38,7 +39,9 @@ from ems_core.node import spin
 from ems_core.plans import PlanBook, validate_plan
 from ems_msgs.msg import BatteryPlan, CommunityObservation, GatewayEvent
 from ems_sim.bag import BagRecorder, offered_qos_of
-from ems_sim.dataset import load_phase
+from ems_site import format as site_format
+from ems_site.providers import for_site
+from ems_site.source import community_data
 
 from .controller import (
     Battery,
@@ -52,15 +55,16 @@ from .controller import (
     Write,
 )
 from .devices import DeviceError, ModbusDevice
-from .site import SiteData, load_site
+from .site import SiteData, file_prices, load_site
+from .sunspec import SunSpecDevice
 
 # The topics, their names and QoS: ems_core.contract (docs/design.md section 3).
 EVENT_TOPIC = GATEWAY_EVENT.name
 BAG_TOPICS = (OBSERVATION.name, FORECAST.name, PLAN.name, METRICS.name, EVENT_TOPIC)
-STANDARD = ("phase", "horizon")
+STANDARD = ("phase", "horizon", "site")
 PARAMETERS = [
     ("site_file", ""),
-    ("period_s", 3600.0),
+    ("period_s", 0.0),
     ("control_period_s", 1.0),
     ("epoch_s", 0.0),
     ("epoch_step", 0),
@@ -89,6 +93,15 @@ def start_of_utc_year(now_s: float) -> float:
     """Wall time at which the UTC year of ``now_s`` began (the default epoch)."""
     year = datetime.datetime.fromtimestamp(now_s, datetime.timezone.utc).year
     return datetime.datetime(year, 1, 1, tzinfo=datetime.timezone.utc).timestamp()
+
+
+def default_epoch(data, site: bool, now_s: float) -> float:
+    """Step 0's wall time: a site's first timestamp (steps count UTC intervals from it, so DST
+    never shifts them), else (a CityLearn phase) the start of the current UTC year.
+    """
+    if site and data.timestamps is not None:
+        return data.timestamps[0].timestamp()
+    return start_of_utc_year(now_s)
 
 
 def event_msg(e: Event, stamp_ns: int) -> GatewayEvent:
@@ -138,6 +151,7 @@ class GatewayNode(LifecycleNode):
         self.failed = False
         self.hours_closed = 0
         self.first_boundary = 0  # the first hour boundary the control loop closes
+        self.discovered: dict = {}  # device name -> the SunSpec discovery last reported
 
     @property
     def step(self) -> int:
@@ -168,23 +182,33 @@ class GatewayNode(LifecycleNode):
             name: self.get_parameter(name).value
             for name in (*STANDARD, *(n for n, _ in PARAMETERS))
         }
-        if not prm["site_file"]:
+        site = str(prm["site"] or "").strip()
+        spec = site_format.read(site) if site else None
+        device_file = prm["site_file"] or (
+            str(spec.folder / spec.devices) if spec is not None and spec.devices else ""
+        )
+        if not device_file:
             raise ValueError(
-                "site_file: required (the YAML file naming each building's meter and battery)"
+                "site_file: required (the YAML file naming each building's meter and battery), "
+                "or a site whose site.yaml names it as devices"
             )
+        self.buildings = load_site(device_file)
+        self.ids = [b.building_id for b in self.buildings]
+        data = community_data(site, str(prm["phase"]), self.ids)
+        providers = for_site(spec, file_prices(data)) if spec is not None else (None, None)
+        self.site_data = SiteData(data, int(prm["horizon"]), *providers)
+        step_s = data.step_hours * 3600.0
         config = ControlConfig(
-            float(prm["period_s"]),
+            float(prm["period_s"]) or step_s,
             float(prm["control_period_s"]),
             float(prm["soc_min_frac"]),
             float(prm["soc_max_frac"]),
             float(prm["ramp_kw_per_s"]),
             float(prm["watchdog_timeout_s"]),
             float(prm["safe_setpoint_kw"]),
+            data.step_hours,
         )
-        self.buildings = load_site(prm["site_file"])
-        self.ids = [b.building_id for b in self.buildings]
-        self.site_data = SiteData(load_phase(str(prm["phase"]), self.ids), int(prm["horizon"]))
-        epoch_s = float(prm["epoch_s"]) or start_of_utc_year(time.time())
+        epoch_s = float(prm["epoch_s"]) or default_epoch(data, bool(site), time.time())
         self.clock = HourClock(epoch_s, int(prm["epoch_step"]), config.period_s)
         self.controller = Controller(
             [
@@ -213,14 +237,24 @@ class GatewayNode(LifecycleNode):
                 for t in (PLAN.name, FORECAST.name, METRICS.name)
             ]
 
+        timing = (
+            float(prm["modbus_timeout_s"]),
+            float(prm["reconnect_min_s"]),
+            float(prm["reconnect_max_s"]),
+        )
+
         def device(i, role, cfg):
-            return ModbusDevice(
-                self.controller.device_name(i, role),
+            name = self.controller.device_name(i, role)
+            if cfg.sunspec is None:
+                return ModbusDevice(name, cfg.endpoint, cfg.register_map, *timing)
+            return SunSpecDevice(
+                name,
                 cfg.endpoint,
-                cfg.register_map,
-                float(prm["modbus_timeout_s"]),
-                float(prm["reconnect_min_s"]),
-                float(prm["reconnect_max_s"]),
+                role.value,
+                cfg.sunspec.control,
+                cfg.sunspec.revert_s,
+                *timing,
+                log=self.get_logger().info,
             )
 
         self.meters = [device(i, Device.METER, b.meter) for i, b in enumerate(self.buildings)]
@@ -230,6 +264,8 @@ class GatewayNode(LifecycleNode):
         for i in range(len(self.buildings)):  # connect, and the scale factors for the first write
             self.emit(self.controller.reading(i, Device.METER, self.read(self.meters[i])))
             self.emit(self.controller.reading(i, Device.BATTERY, self.read(self.batteries[i])))
+            for dev in (self.meters[i], self.batteries[i]):  # a SunSpec device's identity
+                self.emit_discovery(i, dev)
         self.get_logger().info(
             f"gateway for {', '.join(self.ids)} configured: hour {self.step} now, period "
             f"{config.period_s:g} s, control every {config.tick_s:g} s, bag "
@@ -397,6 +433,17 @@ class GatewayNode(LifecycleNode):
                 where = f"{e.building_id} " if e.building_id else ""
                 self.get_logger().warning(f"hour {m.step} {where}{e.kind.value}: {e.reason}")
 
+    def emit_discovery(self, i: int, dev) -> None:
+        """A SunSpec device's identity and models (JSON), once per discovery, as a status event
+        (in the bag); nothing for a register-map device or one not discovered yet.
+        """
+        found = getattr(dev, "discovery", None)
+        if found is None or self.discovered.get(dev.name) is found:
+            return
+        self.discovered[dev.name] = found
+        text = f"{dev.name}: SunSpec discovery {json.dumps(found.as_dict(), sort_keys=True)}"
+        self.emit([self.controller.event(i, EventKind.STATUS, text, log=False)])
+
     # -- plans (executor thread) -------------------------------------------------------------
     def on_plan(self, raw: bytes) -> None:
         """Plan callback: add a valid plan to the plan book; a rejected one is an event."""
@@ -480,8 +527,13 @@ class GatewayNode(LifecycleNode):
 
     def close_hour(self, step: int) -> None:
         """Hour ``step`` starts: read the counters and publish the observation of the past hour."""
-        meters = [self.read(dev) for dev in self.meters]
-        batteries = [self.read(dev) for dev in self.batteries]
+        # each building's meter and battery back to back: their counters as close in time as
+        # can be, so no battery energy is counted in one step by one and the next by the other
+        pairs = [(self.read(m), self.read(b)) for m, b in zip(self.meters, self.batteries)]
+        meters, batteries = [m for m, _ in pairs], [b for _, b in pairs]
+        for i, devices in enumerate(zip(self.meters, self.batteries)):
+            for dev in devices:  # re-discovered after a reconnect: say what was found
+                self.emit_discovery(i, dev)
         boundary = self.controller.close_hour(step, meters, batteries)
         self._split_bag(step)
         self.emit(boundary.events)
@@ -494,6 +546,10 @@ class GatewayNode(LifecycleNode):
         self.obs_pub.publish(obs)
         self.record(OBSERVATION.name, serialize_message(obs))
         self.emit(boundary.reports)
+        self.emit(
+            self.controller.event(None, EventKind(kind), text)
+            for kind, text in self.site_data.take_events()
+        )
 
     def observation_msg(self, step: int, hours) -> CommunityObservation:
         """The CommunityObservation of hour ``step``: the hour's measurements and the site data."""

@@ -1,12 +1,13 @@
 """A Modbus TCP server simulating one building's meter and battery inverter, for tests and demos.
 
-The devices have their own physics, advancing on (accelerated) wall-clock time: one data hour
-lasts ``--period`` seconds from ``--epoch`` (the wall time at which hour ``--epoch-step`` starts).
-Each hour is split into ``--substeps`` steps; in each, the battery (``ems_sim.battery.Battery``,
-CityLearn 1.8.0 physics, its power rating scaled to the step length) applies the setpoint last
-written, and the meter counts the building's CityLearn load and PV generation of that hour plus
-the battery's energy as grid import/export. Registers are laid out by the same YAML register maps
-the gateway reads; scale factors are fixed by units (% -> -1, W/Wh -> 0, kW/kWh -> -3).
+The devices have their own physics, advancing on (accelerated) wall-clock time: one data step
+(an hour for the CityLearn phases, the site's control step for ``--site``) lasts ``--period``
+seconds from ``--epoch`` (the wall time at which step ``--epoch-step`` starts). Each step is
+split into ``--substeps`` slices; in each, the battery (``ems_sim.battery.Battery``, CityLearn
+1.8.0 physics at the slice's length) applies the setpoint last written, and the meter counts the
+building's load and PV generation of that step plus the battery's energy as grid import/export.
+Registers are laid out by the same YAML register maps the gateway reads; scale factors are fixed
+by units (% -> -1, W/Wh -> 0, kW/kWh -> -3).
 
 State (SOC, capacity, counters) is saved to ``--state-file`` after every step and write, so a
 killed and restarted device keeps its counters, as a real one does; it restarts in standby. A
@@ -35,7 +36,7 @@ from pymodbus.simulator import SimData, SimDevice
 from pymodbus.simulator.simutils import DataType
 
 from ems_sim.battery import Battery
-from ems_sim.dataset import load_phase
+from ems_site.source import community_data
 
 from .registers import NOT_IMPLEMENTED, RegisterMap, load_register_map
 
@@ -67,6 +68,7 @@ class SiteSimulator:
         period_s: float,
         substeps: int,
         soc0_kwh: float = 0.0,
+        step_hours: float = 1.0,
     ):
         self.load, self.solar = load_kwh, solar_kwh
         self.spec = spec
@@ -77,13 +79,15 @@ class SiteSimulator:
             substeps,
         )
         self.fraction = 1.0 / substeps
+        self.slice_hours = step_hours * self.fraction  # the data hours one slice lasts
         self.battery = Battery(
             spec.capacity_kwh,
-            spec.nominal_power_kw * self.fraction,
+            spec.nominal_power_kw,
             spec.efficiency,
             spec.capacity_loss_coefficient,
             spec.loss_coefficient,
             soc0_kwh,
+            step_hours=self.slice_hours,
         )
         self.counters = Counters()
         self.setpoint_kw = 0.0
@@ -97,9 +101,9 @@ class SiteSimulator:
         target = math.floor((now_s - self.epoch_s) / (self.period_s * self.fraction))
         ran = False
         while self.done < target:
-            hour = (self.epoch_step + self.done // self.substeps) % len(self.load)
-            applied = self.battery.charge(self.setpoint_kw * self.fraction)
-            load, pv = self.load[hour] * self.fraction, self.solar[hour] * self.fraction
+            step = (self.epoch_step + self.done // self.substeps) % len(self.load)
+            applied = self.battery.charge(self.setpoint_kw * self.slice_hours)
+            load, pv = self.load[step] * self.fraction, self.solar[step] * self.fraction
             net = load - pv + applied
             c = self.counters
             c.import_kwh += max(net, 0.0)
@@ -107,9 +111,9 @@ class SiteSimulator:
             c.pv_kwh += pv
             c.charge_kwh += max(applied, 0.0)
             c.discharge_kwh += max(-applied, 0.0)
-            self.power_kw = applied / self.fraction
-            self.grid_kw = net / self.fraction
-            self.pv_kw = pv / self.fraction
+            self.power_kw = applied / self.slice_hours
+            self.grid_kw = net / self.slice_hours
+            self.pv_kw = pv / self.slice_hours
             self.done += 1
             ran = True
         return ran
@@ -178,7 +182,15 @@ class RegisterImage:
     def fill(
         self, registers: list[int], values: dict[str, float], garbage: set[str] = frozenset()
     ) -> None:
-        """Write ``values`` (by role) into ``registers``; the ``garbage`` registers get garbage."""
+        """Write ``values`` (by role) into ``registers``; the ``garbage`` registers get garbage.
+
+        A scale factor grows (never shrinks) until every value sharing it fits its register, as a
+        device rated beyond 65 kW or kWh shows in 10 W / 10 Wh units.
+        """
+        for reg in self.map.registers.values():
+            if reg.scale is not None and reg.role in values and reg.name not in garbage:
+                while not _fits(self.map, reg, values[reg.role], self.sf[reg.scale]):
+                    self.sf[reg.scale] += 1
         for reg in self.map.registers.values():
             i = reg.address - self.start
             if reg.type == "sunssf":
@@ -204,6 +216,14 @@ class RegisterImage:
         image = {reg.address + i: w for i, w in enumerate(words)}
         image.update({self.map.registers[reg.scale].address: self.sf[reg.scale] & 0xFFFF})
         return self.map.value(image, reg)
+
+
+def _fits(regmap: RegisterMap, reg, value: float, sf: int) -> bool:
+    try:
+        regmap.encode(_unchecked(reg), value, sf)
+    except ValueError:
+        return sf >= 9  # nothing fits: let encode say so
+    return True
 
 
 def _unchecked(reg):
@@ -294,8 +314,11 @@ def parse_args(argv=None):
     p.add_argument("--port", type=int, default=0, help="0: any free port (see --port-file)")
     p.add_argument("--port-file", default="", help="write the bound port here once listening")
     p.add_argument("--phase", default="3")
+    p.add_argument("--site", default="", help="a site folder (site.yaml); instead of --phase")
     p.add_argument("--building", default="11")
-    p.add_argument("--period", type=float, default=3600.0, help="wall seconds per data hour")
+    p.add_argument(
+        "--period", type=float, default=0.0, help="wall seconds per data step; 0: real time"
+    )
     p.add_argument(
         "--epoch",
         type=float,
@@ -305,8 +328,8 @@ def parse_args(argv=None):
     p.add_argument("--epoch-step", type=int, default=0)
     p.add_argument("--substeps", type=int, default=60)
     p.add_argument("--soc0", type=float, default=0.0, help="initial SOC [kWh]")
-    p.add_argument("--meter-map", default=str(share / "sunspec_meter.yaml"))
-    p.add_argument("--battery-map", default=str(share / "sunspec_battery.yaml"))
+    p.add_argument("--meter-map", default=str(share / "vendor_meter.yaml"))
+    p.add_argument("--battery-map", default=str(share / "vendor_battery.yaml"))
     p.add_argument("--meter-unit", type=int, default=1)
     p.add_argument("--battery-unit", type=int, default=2)
     p.add_argument("--control-unit", type=int, default=250)
@@ -318,16 +341,17 @@ def parse_args(argv=None):
 
 async def serve(args) -> None:
     """Serve the simulated devices over Modbus TCP until SIGTERM or SIGINT."""
-    data = load_phase(args.phase, [args.building])
+    data = community_data(args.site, args.phase, [args.building])
     sim = SiteSimulator(
         data.non_shiftable_load_kwh[:, 0],
         data.solar_generation_kwh[:, 0],
         data.batteries[0],
         args.epoch or time.time(),
         args.epoch_step,
-        args.period,
+        args.period or data.step_hours * 3600.0,
         args.substeps,
         args.soc0,
+        data.step_hours,
     )
     if args.state_file and os.path.exists(args.state_file):
         sim.restore(json.loads(pathlib.Path(args.state_file).read_text()))

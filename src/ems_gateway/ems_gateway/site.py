@@ -2,8 +2,9 @@
 
 Pure core (no ROS). Hourly energies come from the devices' energy counters read at each hour
 boundary: hour k-1 = counters at k minus counters at k-1, so nothing is lost between control
-ticks. What the meters cannot tell (tariff, carbon intensity for the next Hp hours, weather and
-calendar for the forecaster) comes from :class:`SiteData`, here the CityLearn phase data.
+ticks. What the meters cannot tell (tariff, carbon intensity for the next Hp steps, weather and
+calendar for the forecaster) comes from :class:`SiteData`: the site folder's data (or a CityLearn
+phase's), and the site's live providers where it has them.
 """
 
 from __future__ import annotations
@@ -13,12 +14,35 @@ import math
 import pathlib
 
 import numpy as np
+import pandas as pd
 import yaml
 
-from ems_sim.dataset import EXOGENOUS_COLUMNS, CommunityData
+from ems_site.data import (
+    CALENDAR_COLUMNS,
+    EXOGENOUS_COLUMNS,
+    PREDICTION_HOURS,
+    WEATHER_VARIABLES,
+    CommunityData,
+    calendar,
+)
+from ems_site.providers import (
+    WEATHER_COLUMNS,
+    FilePrices,
+    ProvidedForecasts,
+    ProvidedPrices,
+    ProviderError,
+)
 
 from .devices import Endpoint
 from .registers import RegisterMap, load_register_map
+from .sunspec import SerialEndpoint, SunSpecConfig, parse_device_config
+
+# a battery's commissioning keys, beside its device keys
+RATINGS = ("max_charge_kw", "max_discharge_kw", "efficiency")
+
+
+def _device_keys(d: dict) -> dict:
+    return {k: v for k, v in d.items() if k not in RATINGS}
 
 
 class SiteConfigError(ValueError):
@@ -27,10 +51,13 @@ class SiteConfigError(ValueError):
 
 @dataclasses.dataclass(frozen=True)
 class DeviceConfig:
-    """One device of a building: where it answers and its register map."""
+    """One device of a building: where it answers, and its register map (a vendor device) or
+    its SunSpec options (a SunSpec device: the models are discovered).
+    """
 
-    endpoint: Endpoint
-    register_map: RegisterMap
+    endpoint: Endpoint | SerialEndpoint
+    register_map: RegisterMap | None
+    sunspec: SunSpecConfig | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,7 +99,14 @@ def load_site(path: str | pathlib.Path) -> list[BuildingConfig]:
             d = b.get(kind)
             field = f"{where}.{kind}"
             if not isinstance(d, dict):
-                fail(field, "expected a mapping with host, port, unit_id, register_map")
+                fail(field, "expected a mapping with host, port, unit_id[, register_map]")
+            if "register_map" not in d:  # a SunSpec device: {host, port, unit_id} or serial
+                try:
+                    cfg = parse_device_config(_device_keys(d), kind, field)
+                except ValueError as exc:
+                    raise SiteConfigError(f"{path}: {exc}") from exc
+                devices[kind] = DeviceConfig(cfg.endpoint, None, cfg)
+                continue
             if not isinstance(d.get("host"), str):
                 fail(f"{field}.host", f"expected a host name or address, got {d.get('host')!r}")
             for key, hi in (("port", 65535), ("unit_id", 255)):
@@ -206,37 +240,157 @@ class HourMeter:
         return self.last, stale, notes
 
 
+WEATHER_OF_PROVIDER = dict(zip(WEATHER_COLUMNS, WEATHER_VARIABLES))  # provider -> exogenous
+
+
 class SiteData:
-    """Tariff, carbon intensity, weather and calendar by hour of the data (hour of year = step,
-    wrapping).
+    """What the devices cannot tell, by step: tariff, carbon, weather and calendar.
+
+    Step k is row k of the site's data (a site folder, or a CityLearn phase). Past the end of the
+    data (a live site running beyond its files) a row repeats the data's last whole week, the
+    same local weekday and time, and the calendar columns are computed from the step's own time.
+    Live providers (``ems_site.providers`` fallback cores), where the site has them, serve the
+    import prices and the weather forecasts instead; what they say about a fallback is kept in
+    ``events`` for the node to publish.
     """
 
-    def __init__(self, data: CommunityData, price_horizon: int):
+    def __init__(
+        self,
+        data: CommunityData,
+        price_horizon: int,
+        prices: ProvidedPrices | None = None,
+        forecasts: ProvidedForecasts | None = None,
+    ):
         if price_horizon < 1:
             raise ValueError(f"horizon: must be >= 1, got {price_horizon}")
         self.data = data
         self.price_horizon = price_horizon
         self.exogenous_names = EXOGENOUS_COLUMNS
+        self.price_provider, self.forecast_provider = prices, forecasts
+        self.events: list[tuple[str, str]] = []  # (kind, text): EventKind values
+        self._last_kind: dict[str, str] = {}
+        self._served_price: dict[int, float] = {}  # step -> the import price served for it
+        n = data.n_steps
+        self._week = min(n, round(7 * 24 / data.step_hours))
+        self._wrapped_said = False
 
-    def _hours(self, step: int, n: int) -> np.ndarray:
-        return np.arange(step, step + n) % self.data.n_hours
+    # -- where a step is in the data -----------------------------------------------------------
+    def row(self, step: int) -> int:
+        """The data row serving ``step``: itself, or past the end the last week's same time."""
+        n = self.data.n_steps
+        if 0 <= step < n:
+            return step
+        if step >= n and not self._wrapped_said:
+            self._wrapped_said = True
+            self.events.append(
+                (
+                    "status",
+                    f"step {step} is past the site data's end (step {n - 1}): tariff, carbon and "
+                    "weather files repeat their last week from here",
+                )
+            )
+        return n - self._week + (step - n) % self._week if step >= n else step % n
 
+    def _rows(self, step: int, count: int) -> np.ndarray:
+        return np.array([self.row(k) for k in range(step, step + count)])
+
+    def step_time(self, step: int) -> pd.Timestamp | None:
+        """The UTC start of ``step`` (None when the data have no timestamps)."""
+        stamps = self.data.timestamps
+        if stamps is None:
+            return None
+        return stamps[0] + pd.Timedelta(minutes=self.data.step_minutes) * step
+
+    # -- what the observation carries ----------------------------------------------------------
     def prices(self, step: int) -> np.ndarray:
-        """The tariff of the ``price_horizon`` hours from ``step`` on."""
-        return self.data.price_per_kwh[self._hours(step, self.price_horizon)]
+        """The import tariff of the ``price_horizon`` steps from ``step`` on."""
+        values = self.data.price_per_kwh[self._rows(step, self.price_horizon)]
+        start = self.step_time(step)
+        if self.price_provider is not None and start is not None:
+            end = start + pd.Timedelta(minutes=self.data.step_minutes) * self.price_horizon
+            served = self._ask("prices", lambda: self.price_provider.prices(start, end))
+            if served is not None and len(served) == self.price_horizon:
+                values = served["import_per_kwh"].to_numpy(float)
+        self._served_price[step] = float(values[0])
+        self._served_price.pop(step - 2, None)
+        return values
 
     def carbon(self, step: int) -> np.ndarray:
-        """The carbon intensity of the ``price_horizon`` hours from ``step`` on."""
-        return self.data.carbon_kg_per_kwh[self._hours(step, self.price_horizon)]
+        """The carbon intensity of the ``price_horizon`` steps from ``step`` on."""
+        return self.data.carbon_kg_per_kwh[self._rows(step, self.price_horizon)]
 
     def previous_price(self, step: int) -> float:
-        """The tariff of the hour before ``step``."""
-        return float(self.data.price_per_kwh[(step - 1) % self.data.n_hours])
+        """The import tariff of the step before ``step`` (as served then, where it was)."""
+        if step - 1 in self._served_price:
+            return self._served_price[step - 1]
+        return float(self.data.price_per_kwh[self.row(step - 1)])
 
     def previous_carbon(self, step: int) -> float:
-        """The carbon intensity of the hour before ``step``."""
-        return float(self.data.carbon_kg_per_kwh[(step - 1) % self.data.n_hours])
+        """The carbon intensity of the step before ``step``."""
+        return float(self.data.carbon_kg_per_kwh[self.row(step - 1)])
 
     def exogenous(self, step: int) -> np.ndarray:
-        """Row step-1: the last row published by the start of hour ``step``."""
-        return self.data.exogenous[(step - 1) % self.data.n_hours].copy()
+        """Row step-1: the last row published by the start of ``step``."""
+        row = self.data.exogenous[self.row(step - 1)].copy()
+        when = self.step_time(step - 1)
+        if when is None:
+            return row
+        names = list(self.exogenous_names)
+        if step - 1 >= self.data.n_steps:  # past the data: the calendar of the step's own time
+            cal = calendar(pd.DatetimeIndex([when]), self.data.time_zone)[0]
+            for j, name in enumerate(CALENDAR_COLUMNS):
+                row[names.index(name)] = cal[j]
+        if self.forecast_provider is not None:
+            forecast = self._ask("weather", lambda: self.forecast_provider.forecast(when))
+            if forecast is not None:
+                self._apply_forecast(row, names, forecast, when)
+        return row
+
+    def _apply_forecast(self, row, names, forecast: pd.DataFrame, when: pd.Timestamp) -> None:
+        """The 6/12/24 h columns from a provider's forecast: its latest target at or before
+        ``when + h`` (within the hour before), the row's own value where it has none.
+        """
+        targets = forecast.index.tz_convert("UTC")
+        for h in PREDICTION_HOURS:
+            wanted = when + pd.Timedelta(hours=h)
+            pos = targets.searchsorted(wanted, side="right") - 1
+            if pos < 0 or wanted - targets[pos] >= pd.Timedelta(hours=1):
+                continue
+            for column, variable in WEATHER_OF_PROVIDER.items():
+                value = float(forecast[column].iloc[pos])
+                if np.isfinite(value):
+                    row[names.index(f"{variable}_predicted_{h}h")] = value
+
+    def _ask(self, what: str, call):
+        """A provider's values; a fallback or a failure becomes an event (on change of kind)."""
+        try:
+            values, event = call()
+            kind, text = event.kind.value, event.line()
+        except ProviderError as exc:  # nothing the provider or its secondary can serve
+            values, kind = None, "FAILED"
+            text = f"{what}: {exc}; the site's files serve"
+        if kind != self._last_kind.get(what):
+            if kind != "OK" or what in self._last_kind:
+                self.events.append(("provider_fallback" if kind != "OK" else "status", text))
+            self._last_kind[what] = kind
+        return values
+
+    def take_events(self) -> list[tuple[str, str]]:
+        """The (kind, text) notes since the last call."""
+        events, self.events = self.events, []
+        return events
+
+
+def file_prices(data: CommunityData) -> FilePrices | None:
+    """The site's own tariff as a price provider (the secondary behind a live one)."""
+    if data.timestamps is None:
+        return None
+    export = data.export_price_per_kwh
+    frame = pd.DataFrame(
+        {
+            "import_per_kwh": data.price_per_kwh,
+            "export_per_kwh": np.zeros(data.n_steps) if export is None else export,
+        },
+        index=data.timestamps,
+    )
+    return FilePrices(frame, data.step_minutes, name="site tariff")

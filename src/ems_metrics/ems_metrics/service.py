@@ -61,7 +61,7 @@ class MetricsService:
         service = cls(
             horizon,
             end_step,
-            load_factor_window=load_factor_window(data.step_hours),
+            load_factor_window=None if labels is not None else load_factor_window(data.step_hours),
             labelled_windows=labels is not None,
             with_export_price=data.export_price_per_kwh is not None,
         )

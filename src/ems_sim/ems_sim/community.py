@@ -67,12 +67,12 @@ class Community:
         """``initial_soc_kwh`` / ``initial_capacity_kwh`` (per building) resume batteries where a
         recorded run left them (default: CityLearn's empty, new batteries).
         """
-        hours = data.n_hours - start if hours is None else int(hours)
-        if not 0 <= start < data.n_hours:
-            raise ValueError(f"start_step: {start} outside 0..{data.n_hours - 1}")
-        if hours < 2 or start + hours > data.n_hours:
+        hours = data.n_steps - start if hours is None else int(hours)
+        if not 0 <= start < data.n_steps:
+            raise ValueError(f"start_step: {start} outside 0..{data.n_steps - 1}")
+        if hours < 2 or start + hours > data.n_steps:
             raise ValueError(
-                f"hours: {hours} must be >= 2 and start_step + hours <= {data.n_hours}"
+                f"hours: {hours} must be >= 2 and start_step + hours <= {data.n_steps}"
             )
         self.data = data
         self.start = start
@@ -212,27 +212,34 @@ class Community:
         return self._site_columns(frame, rows, shape[1])
 
     def _site_columns(self, frame, rows, n_buildings):
-        """A site's own columns after the standard ones, where the CityLearn phases have none:
-        ``time`` (the step's local start), ``step_minutes``, ``export_price_per_kwh``,
-        ``kpi_window`` (the calendar-month window label) and ``filled`` (a gap was filled).
-        """
-        d = self.data
-        plain = (
-            d.step_minutes == 60
-            and d.export_price_per_kwh is None
-            and d.window_labels() is None
-            and d.filled is None
-        )
-        if plain or d.timestamps is None:
-            return frame
-        local = d.local_times()[rows]
-        frame["time"] = np.repeat(local.strftime("%Y-%m-%dT%H:%M:%S%z").to_numpy(), n_buildings)
-        frame["step_minutes"] = d.step_minutes
-        if d.export_price_per_kwh is not None:
-            frame["export_price_per_kwh"] = np.repeat(d.export_price_per_kwh[rows], n_buildings)
-        labels = d.window_labels()
-        if labels is not None:
-            frame["kpi_window"] = np.repeat(labels[rows], n_buildings)
-        if d.filled is not None:
-            frame["filled"] = d.filled[rows].ravel()
+        """A site's own columns after the standard ones (see :func:`add_site_columns`)."""
+        filled = None if self.data.filled is None else self.data.filled[rows].ravel()
+        return add_site_columns(self.data, frame, np.repeat(rows, n_buildings), filled)
+
+
+def add_site_columns(data, frame, steps, filled=None):
+    """A site's own columns after the standard ones, where the CityLearn phases have none, for a
+    frame whose rows are at data rows ``steps``: ``time`` (the step's local start),
+    ``step_minutes``, ``export_price_per_kwh``, ``kpi_window`` (the calendar-month window label)
+    and ``filled`` (a gap was filled; given per row).
+    """
+    d = data
+    plain = (
+        d.step_minutes == 60
+        and d.export_price_per_kwh is None
+        and d.window_labels() is None
+        and d.filled is None
+    )
+    if plain or d.timestamps is None:
         return frame
+    steps = np.asarray(steps, dtype=np.int64)
+    frame["time"] = d.local_times()[steps].strftime("%Y-%m-%dT%H:%M:%S%z").to_numpy()
+    frame["step_minutes"] = d.step_minutes
+    if d.export_price_per_kwh is not None:
+        frame["export_price_per_kwh"] = d.export_price_per_kwh[steps]
+    labels = d.window_labels()
+    if labels is not None:
+        frame["kpi_window"] = labels[steps]
+    if filled is not None:
+        frame["filled"] = filled
+    return frame

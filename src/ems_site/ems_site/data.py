@@ -75,11 +75,6 @@ class CommunityData:
         return (local.year * 12 + local.month - 1).to_numpy(np.int64)
 
     @property
-    def n_hours(self) -> int:
-        """The number of steps of data (hours at a 60-minute step)."""
-        return self.price_per_kwh.shape[0]
-
-    @property
     def n_steps(self) -> int:
         """The number of steps of data."""
         return self.price_per_kwh.shape[0]
@@ -132,12 +127,8 @@ def calendar(timestamps: pd.DatetimeIndex, time_zone: str, holidays=()) -> np.nd
     if len(holidays):
         dates = pd.Index(local.date)
         day_type[dates.isin(pd.Index(pd.to_datetime(list(holidays)).date))] = 8.0
-    dst = np.array([bool(t.dst()) for t in local], float) if _has_dst(time_zone) else None
-    if dst is None:
-        dst = np.zeros(len(local))
+    # one dst() call per distinct UTC offset: the steps sharing an offset share summer time
+    offset = (local.tz_localize(None) - timestamps.tz_convert("UTC").tz_localize(None)).to_numpy()
+    _, first, which = np.unique(offset, return_index=True, return_inverse=True)
+    dst = np.array([bool(local[i].dst()) for i in first], float)[which.ravel()]
     return np.column_stack([local.month.to_numpy(float), np.asarray(hour, float), day_type, dst])
-
-
-def _has_dst(time_zone: str) -> bool:
-    zone = pd.Timestamp("2000-01-01", tz=time_zone).tzinfo
-    return any(bool(pd.Timestamp(f"2000-{m:02d}-15", tz=zone).dst()) for m in (1, 4, 7, 10))

@@ -87,7 +87,13 @@ class SiteSpec:
     currency: str = ""
     kpi_windows: str = "months"
     forecaster: str = "blend"
+    devices: str = ""  # the gateway's device file, relative to the site folder
+    providers: tuple[ProviderSpec, ...] = ()
     folder: pathlib.Path = pathlib.Path(".")
+
+    def provider(self, role: str) -> ProviderSpec | None:
+        """The live service the site names for ``role``, if any."""
+        return next((p for p in self.providers if p.role == role), None)
 
     @property
     def step_hours(self) -> float:
@@ -230,7 +236,70 @@ SITE_KEYS = (
     "kpi_windows",
     "forecaster",
     "devices",
+    "providers",
 )
+# Live services a site may name, by role: service -> (required options, optional options).
+PROVIDER_SERVICES = {
+    "prices": {
+        "entsoe": (
+            ("area",),
+            (
+                "api_key_env",
+                "import_adder_per_kwh",
+                "export_factor",
+                "endpoint",
+                "timeout_s",
+                "deadline_s",
+            ),
+        )
+    },
+    "weather_forecasts": {
+        "open-meteo": (
+            ("latitude", "longitude"),
+            ("url", "timeout_s", "deadline_s", "max_last_good_age_h"),
+        )
+    },
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class ProviderSpec:
+    """A live service serving one role (prices or weather forecasts), with its options."""
+
+    role: str
+    service: str
+    options: tuple[tuple[str, object], ...] = ()
+
+    def option(self, key: str, default=None):
+        """One option's value, or ``default``."""
+        return dict(self.options).get(key, default)
+
+
+def _providers(doc, path) -> tuple[ProviderSpec, ...]:
+    _no_unknown(doc, list(PROVIDER_SERVICES), path)
+    out = []
+    for role, services in PROVIDER_SERVICES.items():
+        if role not in doc:
+            continue
+        where = [*path, role]
+        entry = _get(doc, role, path, dict)
+        service = _get(entry, "service", where, str)
+        if service not in services:
+            raise SiteError(
+                f"{_where([*where, 'service'])}: {service!r}; choose one of {tuple(services)}"
+            )
+        required, optional = services[service]
+        _no_unknown(entry, ["service", *required, *optional], where)
+        options = []
+        for key in (*required, *optional):
+            if key not in entry:
+                if key in required:
+                    raise SiteError(f"{_where([*where, key])}: missing")
+                continue
+            text = key in ("area", "api_key_env", "endpoint", "url")
+            options.append((key, _get(entry, key, where, str if text else float)))
+        out.append(ProviderSpec(role, service, tuple(options)))
+    return tuple(out)
 
 
 def parse(doc, folder: pathlib.Path) -> SiteSpec:
@@ -316,6 +385,8 @@ def parse(doc, folder: pathlib.Path) -> SiteSpec:
         holidays=tuple(holidays),
         max_gap_steps=max_gap,
         currency=_get(doc, "currency", [], str, ""),
+        devices=_get(doc, "devices", [], str, ""),
+        providers=_providers(_get(doc, "providers", [], dict, {}), ["providers"]),
         folder=pathlib.Path(folder),
     )
 
@@ -386,4 +457,10 @@ def to_yaml(spec: SiteSpec) -> str:
         "kpi_windows": spec.kpi_windows,
         "forecaster": spec.forecaster,
     }
+    if spec.devices:
+        doc["devices"] = spec.devices
+    if spec.providers:
+        doc["providers"] = {
+            p.role: {"service": p.service, **dict(p.options)} for p in spec.providers
+        }
     return yaml.safe_dump(doc, sort_keys=False)

@@ -192,10 +192,9 @@ def read_series(
         values[c] = arr
     grid = pd.date_range(index[0], index[-1], freq=step)
     table = pd.DataFrame(values, index=index).reindex(grid)
-    missing = table.isna().to_numpy()
-    filled = missing.any(axis=1)
+    filled = table.isna().to_numpy().any(axis=1)
     if filled.any():
-        _check_gaps(table, file, spec, frame, index)
+        _check_gaps(table, file, spec, index)
         table = table.interpolate(method="linear", limit_area="inside")
         n = int(filled.sum())
         notes.filled.append(
@@ -208,8 +207,8 @@ def read_series(
     return Series(file, grid, table, filled)
 
 
-def _check_gaps(table, file, spec, frame, index):
-    missing = table.isna().to_numpy().any(axis=1)
+def _check_gaps(table, file, spec, index) -> None:
+    """SiteError for the first gap longer than ``max_gap_steps``, naming its span and file row."""
     for column in table.columns:
         gap = table[column].isna().to_numpy()
         edges = np.flatnonzero(np.diff(np.r_[0, gap.astype(int), 0]))
@@ -223,7 +222,6 @@ def _check_gaps(table, file, spec, frame, index):
                     f"(before file row {before + 1}) is longer than max_gap_steps "
                     f"({spec.max_gap_steps}); fill it or shorten the site's span"
                 )
-    return missing
 
 
 def _weather_predictions(obs: Series, forecasts: pd.DataFrame | None, spec, grid, notes):

@@ -29,6 +29,8 @@ import numpy as np
 import pandas as pd
 import requests
 
+from .data import PREDICTION_HOURS
+
 PRICE_COLUMNS = ("import_per_kwh", "export_per_kwh")
 WEATHER_COLUMNS = (
     "temperature_c",
@@ -882,3 +884,57 @@ class ProvidedForecasts(_Fallback):
             remember,
             last_good,
         )
+
+
+# --- a site's providers ---------------------------------------------------------------------
+
+
+def for_site(spec, secondary_prices: PriceProvider | None = None, environ=None):
+    """(ProvidedPrices or None, ProvidedForecasts or None) for the live services ``spec`` (a
+    ``format.SiteSpec``) names; ``secondary_prices`` (the site's own tariff) stands in when the
+    live prices fail. ProviderError names the option that cannot be used.
+    """
+    import os
+
+    environ = os.environ if environ is None else environ
+    prices = forecasts = None
+    entry = spec.provider("prices")
+    if entry is not None:  # the only price service so far: entsoe
+        key_env = entry.option("api_key_env", "ENTSOE_API_KEY")
+        key = environ.get(key_env, "")
+        if not key:
+            raise ProviderError(
+                f"providers.prices: the ENTSO-E API key is read from ${key_env}, which is unset"
+            )
+        live = EntsoePrices(
+            key,
+            entry.option("area"),
+            entry.option("import_adder_per_kwh", 0.0),
+            entry.option("export_factor", 1.0),
+            step_minutes=spec.step_minutes,
+            endpoint=entry.option("endpoint"),
+            timeout_s=entry.option("timeout_s", 10.0),
+        )
+        prices = ProvidedPrices(
+            live,
+            secondary_prices,
+            step_minutes=spec.step_minutes,
+            deadline_s=entry.option("deadline_s", 15.0),
+        )
+    entry = spec.provider("weather_forecasts")
+    if entry is not None:  # the only weather service so far: open-meteo
+        live = OpenMeteoForecasts(
+            entry.option("latitude"),
+            entry.option("longitude"),
+            entry.option("url", OPEN_METEO_URL),
+            entry.option("timeout_s", 10.0),
+        )
+        forecasts = ProvidedForecasts(
+            live,
+            None,
+            horizon_h=max(PREDICTION_HOURS) + 1,
+            step_minutes=60,
+            max_last_good_age_h=entry.option("max_last_good_age_h", 24.0),
+            deadline_s=entry.option("deadline_s", 15.0),
+        )
+    return prices, forecasts

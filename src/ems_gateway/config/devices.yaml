@@ -7,12 +7,12 @@ buildings:
       host: 192.168.10.21
       port: 502
       unit_id: 1
-      register_map: sunspec_meter.yaml
+      register_map: vendor_meter.yaml
     battery:
       host: 192.168.10.22
       port: 502
       unit_id: 1
-      register_map: sunspec_battery.yaml
+      register_map: vendor_battery.yaml
       max_charge_kw: 5.0
       max_discharge_kw: 5.0
       efficiency: 0.9               # nominal round-trip efficiency, reported to the optimiser
