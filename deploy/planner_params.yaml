@@ -17,5 +17,7 @@
     solver: "piqp"
     seed: 0
     model_efficiency: 0.9110434
-    model_path: ""             # "": $EMS_MODEL_DIR/forecaster_leads<H+v_f-1>_seed<seed>.model.zip, trained at first start if missing
+    model_path: "/var/lib/ems/models/site.model.zip"  # the site's model (ems train --site ... --model
+                               # this file first); ems retrain swaps it, the forecaster reloads it
+                               # "": the global model, $EMS_MODEL_DIR/forecaster_leads<H+v_f-1>_seed<seed>.model.zip
     revision_blend: 0.0

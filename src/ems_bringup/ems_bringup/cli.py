@@ -346,13 +346,6 @@ def _report(args) -> int:
     return 0
 
 
-def _gateway(args) -> int:
-    """``ems gateway scan|read|test-write``: the commissioning tool (ems_gateway.commission)."""
-    from ems_gateway.commission import main as commission
-
-    return commission(args.args)
-
-
 def _site_data(args):
     """``--site``: the site's CommunityData (its windows, export price, local time), else None."""
     if not getattr(args, "site", None):
@@ -554,9 +547,28 @@ def _config(args) -> int:
     return 0
 
 
+# verb -> (module whose main(argv) takes the rest of the command line, help)
+DELEGATED = {
+    "gateway": (
+        "ems_gateway.commission",
+        "commission a device: scan its SunSpec models, read it, test-write a setpoint",
+    ),
+    "retrain": (
+        "ems_forecaster.retrain",
+        "retrain the site's forecaster from the gateway's bags; swap it in if it validates",
+    ),
+}
+
+
 def main(argv=None) -> int:
     """The ``ems`` command: parse the verb and its arguments, run it, and return the exit code."""
+    import importlib
+
     from ems_core import settings
+
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] and argv[0] in DELEGATED:
+        return importlib.import_module(DELEGATED[argv[0]][0]).main(argv[1:])
 
     parser = argparse.ArgumentParser(prog="ems", description=__doc__)
     sub = parser.add_subparsers(dest="verb", required=True)
@@ -732,13 +744,9 @@ def main(argv=None) -> int:
 
 
 def _site_parser(sub) -> None:
-    gateway = sub.add_parser(
-        "gateway",
-        help="commission a device: scan its SunSpec models, read it, test-write a setpoint",
-        add_help=False,
-    )
-    gateway.add_argument("args", nargs=argparse.REMAINDER, help="scan|read|test-write ...")
-    gateway.set_defaults(func=_gateway)
+    # verbs with their own command line (DELEGATED), listed here for `ems -h`
+    sub.add_parser("gateway", help=DELEGATED["gateway"][1])
+    sub.add_parser("retrain", help=DELEGATED["retrain"][1])
     site = sub.add_parser("site", help="site folders: import a CityLearn dataset, check a site")
     verbs = site.add_subparsers(dest="site_verb", required=True)
     imp = verbs.add_parser(

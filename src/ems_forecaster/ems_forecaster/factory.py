@@ -72,11 +72,16 @@ def blended_site_model(params: dict, n_leads: int, seed: int, progress: bool = T
         return None
 
 
-def make_forecast_service(params: dict, progress: bool = True):
+def make_forecast_service(params: dict, progress: bool = True, on_reload=None):
     """``forecast``: point (N = 1), scenarios (``generator``, ``n_scenarios``), perfect (N = 1) or
     replay (the forecasts recorded in ``replay_bag``, issued again at their origins).
 
     The ``perfect`` generator forecasts with the perfect forecaster: N copies of the real future.
+
+    A model read from ``model_path`` is watched (:class:`~ems_forecaster.service.ModelWatcher`):
+    when a retrain swaps a new model in, the next revision forecasts with it; ``on_reload(ok,
+    message)`` hears of each reload or refused file. Not with the site blend (``forecaster:
+    blend``) or the residual-trajectory library, which are fitted to the model once.
     """
     from .scenarios import GENERATORS, make_generator
 
@@ -121,15 +126,25 @@ def make_forecast_service(params: dict, progress: bool = True):
 
     given = params.get("model_path") or None
     model = store.load_or_train(n_leads, seed, given, progress)  # as `prepare`: cached
-    library_model = model
+    library_model = model  # with a given model_path there is no blend: the model itself
     if not given and forecaster(params) == "blend":
         from .blend import BlendedModel
 
         model = BlendedModel(model, blended_site_model(params, n_leads, seed, progress))
-    online = OnlineForecaster(model, steps_per_hour=60 // step_minutes(params))
+    steps_per_hour = 60 // step_minutes(params)
+    online = OnlineForecaster(model, steps_per_hour=steps_per_hour)
+    watcher = None
+    if given and (mode == "point" or generator_name != "residual_trajectories"):
+        watcher = model_watcher(given, n_leads, steps_per_hour, model.exogenous_names, on_reload)
     if mode == "point":
         return ForecastService(
-            online, v_f, horizon, first_step, "lgbm+linear/point", revision_blend=blend
+            online,
+            v_f,
+            horizon,
+            first_step,
+            "lgbm+linear/point",
+            revision_blend=blend,
+            watcher=watcher,
         )
     library = None
     if generator_name == "residual_trajectories":
@@ -148,4 +163,69 @@ def make_forecast_service(params: dict, progress: bool = True):
         generator,
         online.level if library is not None else None,
         blend,
+        watcher if library is None else None,
     )
+
+
+def model_watcher(path, n_leads: int, steps_per_hour: int, exogenous_names, on_reload=None):
+    """A :class:`~ems_forecaster.service.ModelWatcher` of the model file at ``path``: a new
+    model there (``n_leads`` at least, this step and these exogenous columns) gets a fresh
+    :class:`~ems_forecaster.online.OnlineForecaster` fed the old one's history (its online
+    corrections start again); None if the file cannot be watched.
+    """
+    from . import store
+    from .service import ModelWatcher
+
+    names = tuple(exogenous_names)
+    reloaded = _reloaded_class()
+
+    def rebuild(model, old):
+        if tuple(model.exogenous_names) != names:
+            raise ValueError(
+                f"exogenous_names: {list(model.exogenous_names)[:3]}..., the served model's "
+                f"{list(names)[:3]}..."
+            )
+        fresh = reloaded(model, steps_per_hour=steps_per_hour)
+        history = getattr(old, "history", None)
+        if history is not None and history.n_rows:
+            rows = history.arrays()
+            first = history.last_step - history.n_rows + 1
+            for i in range(history.n_rows):
+                # a blend of a row before the week is full is never kept: not computed
+                fresh.quiet = i + 1 < model.window and i + 1 < history.n_rows
+                fresh.observe(first + i, rows.load[i], rows.solar[i], rows.exogenous[i])
+            fresh.quiet = False
+        return fresh
+
+    try:
+        return ModelWatcher(path, lambda p: store.load(p, n_leads), rebuild, on_reload)
+    except OSError:
+        return None
+
+
+def _reloaded_class():
+    """:class:`OnlineForecaster` that takes a reloaded model's history cheaply (lazy: the
+    factory imports no model code until a model is used).
+    """
+    import numpy as np
+
+    from .online import OnlineForecaster
+
+    class Reloaded(OnlineForecaster):
+        """An online forecaster that takes a reloaded model's history without forecasting it.
+
+        Fed from its first observation, an :class:`OnlineForecaster` keeps the blend of a row
+        only once it holds a full week (``model.window`` rows); before, it computes and drops
+        it. While ``quiet`` that blend is not computed (zeros stand in), so the state after the
+        replay is the one a full replay gives, at one forecast's cost instead of a week of them
+        (30 s at 96 leads and 15-minute steps).
+        """
+
+        quiet = False
+
+        def _blend(self) -> np.ndarray:
+            if self.quiet:
+                return np.zeros((self.history.n_buildings, self.model.n_leads))
+            return super()._blend()
+
+    return Reloaded

@@ -52,11 +52,16 @@ class ForecasterNode(Node):
                     "revision_blend",
                     "replay_bag",
                 ),
-            )
+            ),
+            on_reload=self.on_reload,
         )
         self.building_ids = None
         self.pub = publisher(self, FORECAST.name)
         subscription(self, OBSERVATION.name, self.on_observation)
+
+    def on_reload(self, ok: bool, message: str) -> None:
+        """The model file changed: reloaded (info), or refused and the old model kept (error)."""
+        (self.get_logger().info if ok else self.get_logger().error)(f"model: {message}")
 
     def on_observation(self, msg: CommunityObservation) -> None:
         """Observation callback: feed the service, publish what it issues; log a rejected one."""

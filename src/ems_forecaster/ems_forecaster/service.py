@@ -7,6 +7,10 @@ so that the optimiser still has H hours ahead until the next revision.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import os
+import pathlib
+from typing import Callable
 
 import numpy as np
 
@@ -51,6 +55,7 @@ class ForecastService:
         generator=None,
         level=None,
         revision_blend: float = 0.0,
+        watcher: "ModelWatcher | None" = None,
     ):
         if v_f < 1 or horizon < 1:
             raise ValueError(f"v_f, horizon: must be >= 1, got {v_f}, {horizon}")
@@ -65,6 +70,7 @@ class ForecastService:
         self.method = method
         self.generator = generator
         self.level = level
+        self.watcher = watcher  # hot reload of the model file, checked at each revision
         # buildings, exogenous values: a model's columns, else fixed by the first observation taken
         names = getattr(getattr(forecaster, "model", None), "exogenous_names", None)
         self._sizes: tuple[int | None, int | None] = (
@@ -98,6 +104,8 @@ class ForecastService:
         self._sizes = (load.shape[0], exogenous.shape[0])
         if not self.is_revision_step(step):
             return None
+        if self.watcher is not None:  # a retrained model swapped in: forecast with it from now
+            self.forecaster = self.watcher.poll(self.forecaster, step)
         point = np.ascontiguousarray(self.forecaster.forecast(step, self.n_leads), dtype=float)
         if not np.all(
             np.isfinite(point)
@@ -153,3 +161,87 @@ def _checked(field: str, values, length: int | None) -> np.ndarray:
             f"{field}: |value| {np.max(np.abs(array)):.3g} > {MAX_ABS:g} (wrong units?)"
         )
     return array
+
+
+def file_signature(path) -> tuple[int, int, int]:
+    """(inode, mtime in ns, size) of a file: an atomic swap (``os.replace``) changes the inode."""
+    st = os.stat(path)
+    return st.st_ino, st.st_mtime_ns, st.st_size
+
+
+def file_digest(path) -> str:
+    """The sha256 of a file's bytes."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+class ModelWatcher:
+    """Hot reload: watches a model file and hands the service a forecaster on the new model when
+    the file's bytes change (a retrain swapped one in, ``ems_forecaster.retrain``).
+
+    :meth:`poll` costs one ``stat`` while the file's (inode, mtime, size) stay as they were; when
+    they change its sha256 is compared with the served model's, and only new bytes are loaded:
+    ``load(path)`` gives the model, ``rebuild(model, forecaster)`` the forecaster on it (the old
+    one's history replayed into it). A file that is missing, fails to load or does not fit keeps
+    the old model; each outcome is reported once to ``report(ok, message)`` (and kept in
+    :attr:`events`), and a failed file is tried again only when it changes again.
+    """
+
+    def __init__(
+        self,
+        path,
+        load: Callable,
+        rebuild: Callable,
+        report: Callable[[bool, str], None] | None = None,
+    ):
+        self.path = pathlib.Path(path)
+        self._load, self._rebuild, self._report = load, rebuild, report
+        self.signature = file_signature(self.path)
+        self.digest = file_digest(self.path)
+        self._refused: str | None = None  # the digest of the last file that failed
+        self.events: list[tuple[bool, str]] = []
+        self.reloads = 0
+
+    def _say(self, ok: bool, message: str) -> None:
+        self.events.append((ok, message))
+        if self._report is not None:
+            self._report(ok, message)
+
+    def poll(self, forecaster, step: int | None = None):
+        """``forecaster``, or one on the file's new model if it changed and loads."""
+        at = "" if step is None else f"step {step}: "
+        try:
+            signature = file_signature(self.path)
+        except OSError as exc:
+            if self.signature is not None:
+                self.signature = None
+                self._say(False, f"{at}{self.path}: {exc.strerror}; keeping the model served")
+            return forecaster
+        if signature == self.signature:
+            return forecaster
+        self.signature = signature
+        try:
+            digest = file_digest(self.path)
+        except OSError as exc:
+            self._say(False, f"{at}{self.path}: {exc.strerror}; keeping the model served")
+            return forecaster
+        if digest in (self.digest, self._refused):
+            return forecaster
+        old = self.digest
+        try:
+            fresh = self._rebuild(self._load(self.path), forecaster)
+        except Exception as exc:  # noqa: BLE001 — a bad file never stops the forecasts
+            self._refused = digest
+            self._say(
+                False,
+                f"{at}{self.path} changed (sha256 {digest[:12]}) but cannot serve: "
+                f"{' '.join(str(exc).split())}; keeping the model served (sha256 {old[:12]})",
+            )
+            return forecaster
+        self.digest, self._refused = digest, None
+        self.reloads += 1
+        self._say(True, f"{at}reloaded {self.path} (sha256 {old[:12]} -> {digest[:12]})")
+        return fresh

@@ -14,7 +14,7 @@ import dataclasses
 import enum
 import time
 
-from pymodbus.client import ModbusTcpClient
+from pymodbus.client import ModbusSerialClient, ModbusTcpClient
 from pymodbus.exceptions import ConnectionException, ModbusException, ModbusIOException
 
 from .registers import RegisterMap, RegisterValueError
@@ -45,6 +45,58 @@ class Endpoint:
     host: str
     port: int
     unit_id: int
+
+
+@dataclasses.dataclass(frozen=True)
+class SerialEndpoint:
+    """Where a Modbus RTU device answers: a serial line (e.g. RS-485) and its unit id.
+
+    ``host`` and ``port`` name the line in messages, as an ``Endpoint``'s do.
+    """
+
+    device: str
+    unit_id: int
+    baudrate: int = 19200
+    parity: str = "N"
+    stopbits: int = 1
+    bytesize: int = 8
+
+    @property
+    def host(self) -> str:
+        """The serial device, for messages."""
+        return self.device
+
+    @property
+    def port(self) -> str:
+        """The line settings, for messages."""
+        return f"{self.baudrate} {self.bytesize}{self.parity}{self.stopbits}"
+
+
+def parse_endpoint(d: dict, where: str = "device") -> Endpoint | SerialEndpoint:
+    """Where a device of the site file answers: ``{host, port, unit_id}`` (Modbus TCP) or
+    ``{serial, baudrate, unit_id}`` (Modbus RTU); ValueError names ``where`` and the field.
+    """
+
+    def integer(key, lo, hi, default=None):
+        v = d.get(key, default)
+        if not isinstance(v, int) or isinstance(v, bool) or not lo <= v <= hi:
+            raise ValueError(f"{where}.{key}: expected an integer {lo}..{hi}, got {v!r}")
+        return v
+
+    unit = integer("unit_id", 0, 255)
+    if "serial" in d:
+        if not isinstance(d["serial"], str) or not d["serial"]:
+            raise ValueError(
+                f"{where}.serial: expected a serial device, e.g. /dev/ttyUSB0, got {d['serial']!r}"
+            )
+        return SerialEndpoint(d["serial"], unit, integer("baudrate", 1200, 921600, 19200))
+    if not isinstance(d.get("host"), str):
+        raise ValueError(f"{where}.host: expected a host name or address, got {d.get('host')!r}")
+    return Endpoint(d["host"], integer("port", 1, 65535), unit)
+
+
+# one client per serial line (Modbus RTU): the port opens exclusively, its devices share it
+SERIAL_LINES: dict[tuple, ModbusSerialClient] = {}
 
 
 class ModbusDevice:
@@ -82,13 +134,7 @@ class ModbusDevice:
                 waiting=True,
             )
         if self._client is None:
-            self._client = ModbusTcpClient(
-                self.endpoint.host,
-                port=self.endpoint.port,
-                timeout=self.timeout_s,
-                retries=0,
-                reconnect_delay=0,
-            )
+            self._client = self._new_client()
         if not self._client.connected and not self._client.connect():
             self._fail()
             raise DeviceError(
@@ -97,6 +143,30 @@ class ModbusDevice:
                 f"{self.endpoint.port} (retry in {self.backoff_s:.1f} s)",
             )
         return self._client
+
+    def _new_client(self):
+        """Modbus TCP for an ``Endpoint``; for a ``SerialEndpoint`` (Modbus RTU) the line's one
+        client, shared by its devices (a meter and a battery inverter on one RS-485 bus): one
+        device closing it after a failure is reopened by the next request of any.
+        """
+        e = self.endpoint
+        if not isinstance(e, SerialEndpoint):
+            return ModbusTcpClient(
+                e.host, port=e.port, timeout=self.timeout_s, retries=0, reconnect_delay=0
+            )
+        key = (e.device, e.baudrate, e.parity, e.stopbits, e.bytesize)
+        if key not in SERIAL_LINES:
+            SERIAL_LINES[key] = ModbusSerialClient(
+                e.device,
+                baudrate=e.baudrate,
+                parity=e.parity,
+                stopbits=e.stopbits,
+                bytesize=e.bytesize,
+                timeout=self.timeout_s,
+                retries=0,
+                reconnect_delay=0,
+            )
+        return SERIAL_LINES[key]
 
     def _fail(self) -> None:
         """Close the connection and schedule the next attempt (exponential backoff)."""

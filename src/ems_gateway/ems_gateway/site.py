@@ -33,9 +33,9 @@ from ems_site.providers import (
     ProviderError,
 )
 
-from .devices import Endpoint
+from .devices import Endpoint, SerialEndpoint, parse_endpoint
 from .registers import RegisterMap, load_register_map
-from .sunspec import SerialEndpoint, SunSpecConfig, parse_device_config
+from .sunspec import SunSpecConfig, parse_device_config
 
 # a battery's commissioning keys, beside its device keys
 RATINGS = ("max_charge_kw", "max_discharge_kw", "efficiency")
@@ -107,11 +107,10 @@ def load_site(path: str | pathlib.Path) -> list[BuildingConfig]:
                     raise SiteConfigError(f"{path}: {exc}") from exc
                 devices[kind] = DeviceConfig(cfg.endpoint, None, cfg)
                 continue
-            if not isinstance(d.get("host"), str):
-                fail(f"{field}.host", f"expected a host name or address, got {d.get('host')!r}")
-            for key, hi in (("port", 65535), ("unit_id", 255)):
-                if not isinstance(d.get(key), int) or not 0 < d[key] <= hi:
-                    fail(f"{field}.{key}", f"expected an integer 1..{hi}, got {d.get(key)!r}")
+            try:
+                endpoint = parse_endpoint(_device_keys(d), field)
+            except ValueError as exc:
+                raise SiteConfigError(f"{path}: {exc}") from exc
             if not isinstance(d.get("register_map"), str):
                 fail(f"{field}.register_map", "expected a file name (relative to the site file)")
             regmap = load_register_map(path.parent / d["register_map"])
@@ -120,7 +119,7 @@ def load_site(path: str | pathlib.Path) -> list[BuildingConfig]:
                     f"{field}.register_map",
                     f"{d['register_map']} is a {regmap.model} map, not a {kind} map",
                 )
-            devices[kind] = DeviceConfig(Endpoint(d["host"], d["port"], d["unit_id"]), regmap)
+            devices[kind] = DeviceConfig(endpoint, regmap)
         battery = b["battery"]
         numbers = {}
         for key, default, lo, hi in (

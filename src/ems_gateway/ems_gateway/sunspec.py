@@ -37,9 +37,8 @@ import struct
 import time
 
 import sunspec2
-from pymodbus.client import ModbusSerialClient
 
-from .devices import DeviceError, Endpoint, Fault, ModbusDevice
+from .devices import DeviceError, Endpoint, Fault, ModbusDevice, SerialEndpoint, parse_endpoint
 
 MODEL_DIR = pathlib.Path(sunspec2.__file__).parent / "models" / "json"
 BASES = (40000, 0, 50000)
@@ -99,32 +98,6 @@ UNITS = {"W": 1e-3, "Wh": 1e-3, "WH": 1e-3, "%": 1.0, "Pct": 1.0}
 METERS = (201, 202, 203, 204)  # single phase, split phase, wye, delta
 BATTERY_MODELS = (802, 713)  # in order of preference
 CONTROLS = ("124", "704")
-SERIAL_LINES: dict[tuple, ModbusSerialClient] = {}  # one client per serial line (Modbus RTU)
-
-
-@dataclasses.dataclass(frozen=True)
-class SerialEndpoint:
-    """Where a Modbus RTU device answers: a serial line (e.g. RS-485) and its unit id.
-
-    ``host`` and ``port`` name the line in messages, as an ``Endpoint``'s do.
-    """
-
-    device: str
-    unit_id: int
-    baudrate: int = 19200
-    parity: str = "N"
-    stopbits: int = 1
-    bytesize: int = 8
-
-    @property
-    def host(self) -> str:
-        """The serial device, for messages."""
-        return self.device
-
-    @property
-    def port(self) -> str:
-        """The line settings, for messages."""
-        return f"{self.baudrate} {self.bytesize}{self.parity}{self.stopbits}"
 
 
 class SunSpecError(RuntimeError):
@@ -674,15 +647,7 @@ def parse_device_config(d: dict, kind: str, where: str = "device") -> SunSpecCon
             fail(key, f"expected an integer {lo}..{hi}, got {v!r}")
         return v
 
-    unit = integer("unit_id", 0, 255)
-    if "serial" in d:
-        if not isinstance(d["serial"], str) or not d["serial"]:
-            fail("serial", f"expected a serial device, e.g. /dev/ttyUSB0, got {d['serial']!r}")
-        endpoint = SerialEndpoint(d["serial"], unit, integer("baudrate", 1200, 921600, 19200))
-    else:
-        if not isinstance(d.get("host"), str):
-            fail("host", f"expected a host name or address, got {d.get('host')!r}")
-        endpoint = Endpoint(d["host"], integer("port", 1, 65535), unit)
+    endpoint = parse_endpoint(d, where)
     control = str(d.get("control", "124"))
     if kind == "battery" and control not in CONTROLS:
         fail("control", f'expected "124" or "704", got {d.get("control")!r}')
@@ -811,30 +776,6 @@ class SunSpecDevice(ModbusDevice):
             else:
                 self.unreadable.pop(mid, None)
         return out
-
-    def _connected_client(self):
-        """As ModbusDevice's, on pymodbus' serial client for a SerialEndpoint (Modbus RTU).
-
-        The devices of one serial line (an RS-485 bus: a meter and a battery inverter) share
-        its client: the port opens exclusively. One device closing it after a failure is
-        reopened by the next request of any.
-        """
-        if isinstance(self.endpoint, SerialEndpoint) and self._client is None:
-            e = self.endpoint
-            key = (e.device, e.baudrate, e.parity, e.stopbits, e.bytesize)
-            if key not in SERIAL_LINES:
-                SERIAL_LINES[key] = ModbusSerialClient(
-                    e.device,
-                    baudrate=e.baudrate,
-                    parity=e.parity,
-                    stopbits=e.stopbits,
-                    bytesize=e.bytesize,
-                    timeout=self.timeout_s,
-                    retries=0,
-                    reconnect_delay=0,
-                )
-            self._client = SERIAL_LINES[key]
-        return super()._connected_client()
 
     def _request(self, what, call):
         try:

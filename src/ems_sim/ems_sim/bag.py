@@ -445,6 +445,11 @@ def write_metadata(path: pathlib.Path, info: dict) -> None:
     os.replace(tmp, path / "metadata.yaml")
 
 
+def read_info(path):
+    """A bag folder's metadata.yaml as a dict (None when it has none)."""
+    return _read_info(path)
+
+
 def _read_info(path: pathlib.Path) -> dict | None:
     """metadata.yaml's rosbag2_bagfile_information (None without one); BagError if unreadable."""
     meta = path / "metadata.yaml"

@@ -214,7 +214,8 @@ class Community:
     def _site_columns(self, frame, rows, n_buildings):
         """A site's own columns after the standard ones (see :func:`add_site_columns`)."""
         filled = None if self.data.filled is None else self.data.filled[rows].ravel()
-        return add_site_columns(self.data, frame, np.repeat(rows, n_buildings), filled)
+        steps = np.arange(self.data.n_steps)[rows]  # rows: a slice of the data's steps
+        return add_site_columns(self.data, frame, np.repeat(steps, n_buildings), filled)
 
 
 def add_site_columns(data, frame, steps, filled=None):
