@@ -8,6 +8,8 @@
     phase: "3"
     # comma-separated building ids, e.g. 11,12; empty: all of the phase
     buildings: ""
+    # tile the buildings to this many, each copy perturbed and seeded by seed (ems_site.district); 0: the buildings as they are (>= 0)
+    district: 0
     # first step of the run (uncontrolled, as in CityLearn); 24h: in hours [steps] (>= 0)
     start_step: 0
     # steps simulated (hours at 60-min steps); 168h: in hours [steps] (>= 2)

@@ -51,6 +51,13 @@ class RunSettings:
     buildings: str = setting(
         "", "comma-separated building ids, e.g. 11,12; empty: all of the phase"
     )
+    district: int = setting(
+        0,
+        "tile the buildings to this many, each copy perturbed and seeded by seed "
+        "(ems_site.district); 0: the buildings as they are",
+        "",
+        0,
+    )
     start_step: int = setting(
         0, "first step of the run (uncontrolled, as in CityLearn); 24h: in hours", "steps", 0
     )
@@ -128,6 +135,8 @@ class PlanSettings:
 
 SECTIONS = (RunSettings, ForecastSettings, PlanSettings)
 STEP_KEYS = ("start_step", "hours", "v_f", "v_o", "horizon", "adaptive_max_v")
+# the keys that name a run's data (ems_site.source.of_params): every node reading it declares them
+DATA_KEYS = ("site", "phase", "buildings", "district", "seed")
 """Keys counted in control steps; a value such as ``24h`` is hours, in the data's steps."""
 
 

@@ -38,16 +38,13 @@ class ForecasterNode(Node):
             settings.declare(
                 self,
                 (
-                    "site",
-                    "phase",
-                    "buildings",
+                    *settings.DATA_KEYS,
                     "start_step",
                     "v_f",
                     "horizon",
                     "forecast",
                     "generator",
                     "n_scenarios",
-                    "seed",
                     "model_path",
                     "revision_blend",
                     "replay_bag",

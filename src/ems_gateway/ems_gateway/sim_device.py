@@ -69,7 +69,9 @@ class SiteSimulator:
         substeps: int,
         soc0_kwh: float = 0.0,
         step_hours: float = 1.0,
+        building_id: str = "",
     ):
+        self.building_id = building_id
         self.load, self.solar = load_kwh, solar_kwh
         self.spec = spec
         self.epoch_s, self.epoch_step, self.period_s, self.substeps = (
@@ -304,12 +306,10 @@ class SimulatedSite:
         ]
 
 
-def parse_args(argv=None):
-    """The command line options."""
-    from ament_index_python.packages import get_package_share_directory
-
-    share = pathlib.Path(get_package_share_directory("ems_gateway")) / "config"
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def add_building_arguments(p: argparse.ArgumentParser) -> None:
+    """The options every simulated building takes (this simulator's and sunspec_sim's): where
+    it listens, whose data, its clock and its state.
+    """
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=0, help="0: any free port (see --port-file)")
     p.add_argument("--port-file", default="", help="write the bound port here once listening")
@@ -328,33 +328,49 @@ def parse_args(argv=None):
     p.add_argument("--epoch-step", type=int, default=0)
     p.add_argument("--substeps", type=int, default=60)
     p.add_argument("--soc0", type=float, default=0.0, help="initial SOC [kWh]")
-    p.add_argument("--meter-map", default=str(share / "vendor_meter.yaml"))
-    p.add_argument("--battery-map", default=str(share / "vendor_battery.yaml"))
-    p.add_argument("--meter-unit", type=int, default=1)
-    p.add_argument("--battery-unit", type=int, default=2)
-    p.add_argument("--control-unit", type=int, default=250)
     p.add_argument(
         "--state-file", default="", help="persist the device state here (kept across restarts)"
     )
-    return p.parse_args(argv)
 
 
-async def serve(args) -> None:
-    """Serve the simulated devices over Modbus TCP until SIGTERM or SIGINT."""
+def simulator(args, clock=time.time) -> SiteSimulator:
+    """The physics of the building ``args`` name, resumed from its state file if there is one."""
     data = community_data(args.site, args.phase, [args.building])
     sim = SiteSimulator(
         data.non_shiftable_load_kwh[:, 0],
         data.solar_generation_kwh[:, 0],
         data.batteries[0],
-        args.epoch or time.time(),
+        args.epoch or clock(),
         args.epoch_step,
         args.period or data.step_hours * 3600.0,
         args.substeps,
         args.soc0,
         data.step_hours,
+        data.building_ids[0],
     )
     if args.state_file and os.path.exists(args.state_file):
         sim.restore(json.loads(pathlib.Path(args.state_file).read_text()))
+    return sim
+
+
+def parse_args(argv=None):
+    """The command line options."""
+    from ament_index_python.packages import get_package_share_directory
+
+    share = pathlib.Path(get_package_share_directory("ems_gateway")) / "config"
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    add_building_arguments(p)
+    p.add_argument("--meter-map", default=str(share / "vendor_meter.yaml"))
+    p.add_argument("--battery-map", default=str(share / "vendor_battery.yaml"))
+    p.add_argument("--meter-unit", type=int, default=1)
+    p.add_argument("--battery-unit", type=int, default=2)
+    p.add_argument("--control-unit", type=int, default=250)
+    return p.parse_args(argv)
+
+
+async def serve(args) -> None:
+    """Serve the simulated devices over Modbus TCP until SIGTERM or SIGINT."""
+    sim = simulator(args)
     site = SimulatedSite(
         sim,
         load_register_map(args.meter_map),
@@ -371,7 +387,7 @@ async def serve(args) -> None:
         tmp = pathlib.Path(args.port_file + ".tmp")
         tmp.write_text(str(port))
         os.replace(tmp, args.port_file)
-    print(f"sim_device: {data.building_ids[0]} on {args.host}:{port}", flush=True)
+    print(f"sim_device: {sim.building_id} on {args.host}:{port}", flush=True)
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):

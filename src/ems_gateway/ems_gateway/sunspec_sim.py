@@ -46,7 +46,7 @@ from pymodbus.server import ModbusSerialServer, ModbusTcpServer
 from pymodbus.simulator import SimData, SimDevice
 from pymodbus.simulator.simutils import DataType
 
-from .sim_device import SiteSimulator
+from .sim_device import SiteSimulator, add_building_arguments, simulator
 from .sunspec import END_ID, MARKER, SIGNED, ModelDef, decode, encode, model_def
 
 # the scale factors the simulator starts with; every other sunssf point is 0
@@ -520,19 +520,7 @@ def parse_sf(items) -> dict:
 def parse_args(argv=None):
     """The command line options."""
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=int, default=0, help="0: any free port (see --port-file)")
-    p.add_argument("--port-file", default="", help="write the bound port here once listening")
-    p.add_argument("--phase", default="3")
-    p.add_argument("--site", default="", help="a site folder (site.yaml); instead of --phase")
-    p.add_argument("--building", default="11")
-    p.add_argument(
-        "--period", type=float, default=0.0, help="wall seconds per data step; 0: real time"
-    )
-    p.add_argument("--epoch", type=float, default=0.0, help="wall time of --epoch-step; 0: now")
-    p.add_argument("--epoch-step", type=int, default=0)
-    p.add_argument("--substeps", type=int, default=60)
-    p.add_argument("--soc0", type=float, default=0.0, help="initial SOC [kWh]")
+    add_building_arguments(p)
     p.add_argument("--unit", type=int, default=1, help="meter unit id; the battery is unit+1")
     p.add_argument("--meter-unit", type=int, default=0, help="default: --unit")
     p.add_argument("--battery-unit", type=int, default=0, help="default: --unit + 1")
@@ -547,7 +535,6 @@ def parse_args(argv=None):
     p.add_argument("--illegal", type=int, default=0, help="a model answering illegal address")
     p.add_argument("--no-sunspec", action="store_true", help="no 'SunS' marker")
     p.add_argument("--sf", action="append", help="MODEL.POINT=N scale factor (repeatable)")
-    p.add_argument("--state-file", default="", help="persist the device state here")
     p.add_argument("--serial", default="", help="serve Modbus RTU on this serial device instead")
     p.add_argument("--baudrate", type=int, default=19200, help="with --serial (<= 38400)")
     return p.parse_args(argv)
@@ -559,22 +546,7 @@ def _ids(text: str) -> tuple[int, ...]:
 
 def build(args, clock=time.time) -> SunSpecSite:
     """The simulated site of the command line ``args``."""
-    from ems_site.source import community_data
-
-    data = community_data(args.site, args.phase, [args.building])
-    sim = SiteSimulator(
-        data.non_shiftable_load_kwh[:, 0],
-        data.solar_generation_kwh[:, 0],
-        data.batteries[0],
-        args.epoch or clock(),
-        args.epoch_step,
-        args.period or data.step_hours * 3600.0,
-        args.substeps,
-        args.soc0,
-        data.step_hours,
-    )
-    if args.state_file and os.path.exists(args.state_file):
-        sim.restore(json.loads(pathlib.Path(args.state_file).read_text()))
+    sim = simulator(args, clock)
     return SunSpecSite(
         sim,
         args.meter_model,
@@ -586,7 +558,7 @@ def build(args, clock=time.time) -> SunSpecSite:
         not args.no_sunspec,
         parse_sf(args.sf),
         args.state_file,
-        data.building_ids[0],
+        sim.building_id,
         clock,
     )
 

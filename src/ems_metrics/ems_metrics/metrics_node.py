@@ -18,9 +18,7 @@ class MetricsNode(Node):
 
     def __init__(self, **node_options):
         super().__init__("metrics", **node_options)
-        params = settings.declare(
-            self, ("site", "phase", "buildings", "horizon", "start_step", "hours")
-        )
+        params = settings.declare(self, (*settings.DATA_KEYS, "horizon", "start_step", "hours"))
         end = params["start_step"] + params["hours"]
         # the data's step, load-factor windows and export price
         self.service = MetricsService.for_data(params["horizon"], end, of_params(params))

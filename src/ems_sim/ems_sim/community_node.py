@@ -72,9 +72,7 @@ class CommunityNode(Node, LockStep):
         self.params = settings.declare(
             self,
             (
-                "site",
-                "phase",
-                "buildings",
+                *settings.DATA_KEYS,
                 "start_step",
                 "hours",
                 "v_o",

@@ -44,7 +44,15 @@ def forecaster(params) -> str:
 
 
 def of_params(params) -> CommunityData:
-    """The data a run's settings (``site``, ``phase``, ``buildings``) name."""
-    return community_data(
+    """The data a run's settings (``ems_core.settings.DATA_KEYS``) name: the site or phase, its
+    ``buildings``, tiled to ``district`` buildings when that is set (``ems_site.district``).
+    """
+    data = community_data(
         params.get("site", ""), params.get("phase", "3"), params.get("buildings")
     )
+    n = int(params.get("district", 0) or 0)
+    if n:
+        from .district import tile
+
+        data = tile(data, n, int(params.get("seed", 0) or 0))
+    return data
