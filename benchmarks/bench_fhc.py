@@ -26,10 +26,13 @@ import scipy.optimize
 from rosbags.rosbag2 import Reader
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "tests"))
-from ems_optimizer.factory import DEFAULT_MODEL_EFFICIENCY, SWITCHING_WEIGHT  # noqa: E402
+from ems_core.settings import SPECS  # noqa: E402
+from ems_optimizer.factory import SWITCHING_WEIGHT  # noqa: E402
 from ems_optimizer.fhc import FhcProblem  # noqa: E402
 from ems_sim.bag import ems_typestore  # noqa: E402
 from reference_lp import build_reference_lp  # noqa: E402
+
+DEFAULT_MODEL_EFFICIENCY = SPECS["model_efficiency"].default  # what the optimiser plans with
 
 
 def instances_from_bag(bag: pathlib.Path, count: int, horizon: int = 24):
