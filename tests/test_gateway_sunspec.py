@@ -163,17 +163,20 @@ def test_discovered_sunspec_devices_drive_the_loop_and_revert_when_the_gateway_d
         gateway.wait(timeout=(hours + 6) * PERIOD)
         assert gateway.returncode == 0, nodes.log("gateway_node")
 
-        # a second gateway, no bag, SIGKILLed while the batteries work
-        killed_at = {}
-        second = gateway_params(site_file, "", epoch, PERIOD, 0)
+        # a second gateway, no bag, SIGKILLed while the batteries work: with the planner
+        # stopped its watchdog holds both at the safe setpoint, 1 kW charging
+        for name in ("forecaster_node", "optimizer_node"):
+            nodes.procs[name].terminate()
+            nodes.procs[name].wait(15)
+        second = gateway_params(site_file, "", epoch, PERIOD, 0, safe_setpoint_kw=1.0)
         nodes.start("ems_gateway", "gateway_node", second)
-        deadline = time.time() + 12 * PERIOD
+        deadline = time.time() + 20 * PERIOD
         while time.time() < deadline:
-            now = [abs(s.setpoint(c)) for s, c in zip(sims, BUILDINGS.values())]
-            if min(now) > 0.001 and max(now) > 0.05:
+            now = [s.setpoint(c) for s, c in zip(sims, BUILDINGS.values())]
+            if min(now) > 0.5:
                 break
             time.sleep(0.2)
-        assert min(now) > 0.001 and max(now) > 0.05, now  # under the gateway's control
+        assert min(now) > 0.5, now  # both at the gateway's safe setpoint
         os.kill(nodes.procs["gateway_node"].pid, signal.SIGKILL)
         killed_at = time.time()
         time.sleep(REVERT_S - 1.5)
