@@ -435,6 +435,31 @@ def _sweep(args) -> int:
     return 0
 
 
+def _tune(args) -> int:
+    from .config import split_setting
+    from .tune import Search, read_space, trial_id
+
+    if args.workers is not None and args.workers < 1:
+        raise CliError(f"--workers: must be >= 1, got {args.workers}")
+    finals = [p.strip() for p in (args.final_phases or "").split(",") if p.strip()]
+    bad = [p for p in finals if p not in ("1", "2", "3")]
+    if bad:
+        raise CliError(f"--final-phases: {bad[0]!r} is not a phase (1, 2 or 3)")
+    _output_dir(args.out)
+    sets = dict(split_setting(item) for item in args.set)
+    search = Search(read_space(args.space), args.out, args.config, sets, args.phase, args.passes)
+    try:
+        chosen = search.run(args.scheduler, args.workers, progress=not args.quiet)
+        result = {"chosen": chosen, "score": search.score(trial_id(chosen)), "out": args.out}
+        if finals:
+            result.update(search.final(chosen, finals, args.scheduler, args.workers))
+    except RuntimeError as exc:
+        print(f"ems tune: {exc}", file=sys.stderr)
+        return 1
+    print(json.dumps(result, default=str))
+    return 0
+
+
 def _compare(args) -> int:
     import pandas as pd
 
@@ -629,6 +654,30 @@ def main(argv=None) -> int:
     sweep.add_argument("--out", required=True)
     sweep.add_argument("--quiet", action="store_true", help="no progress bar")
     sweep.set_defaults(func=_sweep)
+    tune = sub.add_parser(
+        "tune",
+        help="choose settings on phase 1 or 2 (coordinate search, trials on Dask); "
+        "phase 3 only once, after",
+    )
+    tune.add_argument("space", help="YAML: config key -> candidate values, searched in order")
+    tune.add_argument("--phase", default="2", help="validation phase the search runs on (1, 2)")
+    tune.add_argument("--config", help="params YAML (default: ems_bringup's config/params.yaml)")
+    tune.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key"
+    )
+    tune.add_argument("--passes", type=int, default=2, help="coordinate passes at most")
+    tune.add_argument(
+        "--final-phases",
+        metavar="P,Q",
+        help="after the search, run the chosen settings once on these phases (e.g. 1,3)",
+    )
+    tune.add_argument(
+        "--scheduler", help="address of a running Dask scheduler (default: a local cluster)"
+    )
+    tune.add_argument("--workers", type=int, help="local cluster workers (default: one per core)")
+    tune.add_argument("--out", required=True)
+    tune.add_argument("--quiet", action="store_true", help="no progress bars")
+    tune.set_defaults(func=_tune)
     compare = sub.add_parser(
         "compare", help="net load of several runs in one figure (e.g. oracle vs EMS)"
     )

@@ -14,6 +14,7 @@ once each, as their own tasks, so no two workers train the same model at the sam
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import json
 import os
@@ -167,71 +168,8 @@ def run_sweep(
         )
     failed = []
     if pending:
-        from dask.distributed import Client, LocalCluster, as_completed
-
-        cluster = None
-        if scheduler:
-            client = Client(scheduler)
-        else:
-            n = workers or max(1, (os.cpu_count() or 1))
-            cluster = LocalCluster(
-                n_workers=n,
-                threads_per_worker=1,
-                processes=True,
-                dashboard_address=None,
-                env={"OMP_NUM_THREADS": "1"},
-            )
-            client = Client(cluster)
-        try:
-            models = {}
-            for _, _, cfg in pending:  # one training per distinct model, before any cell needs it
-                models.setdefault(_model_key(cfg), cfg)
-            recipes = preparation_plan(list(models))
-            model_futures = client.map(
-                prepare_models, [[models[k] for k in keys] for keys in recipes], pure=False
-            )
-            for _ in tqdm(
-                as_completed(model_futures),
-                total=len(model_futures),
-                desc="ems sweep: models",
-                unit="recipe",
-                disable=not progress,
-            ):
-                pass
-            by_key = {
-                key: path
-                for keys, paths in zip(recipes, client.gather(model_futures))
-                for key, path in zip(keys, paths)
-            }
-            futures = {}
-            for cid, point, cfg in pending:
-                cfg = {**cfg, "model_path": by_key[_model_key(cfg)]}
-                futures[
-                    client.submit(run_cell, cfg, pure=False, key=f"cell-{cid}-{time.time_ns()}")
-                ] = (cid, point, cfg)
-            bar = tqdm(total=len(futures), desc="ems sweep", unit="cell", disable=not progress)
-            for future in as_completed(futures):
-                cid, point, cfg = futures[future]
-                try:
-                    row = future.result()
-                except (
-                    Exception
-                ) as exc:  # a failed cell is reported and left unstored: a rerun retries it
-                    failed.append(cid)
-                    (store / f"{cid}.error.txt").write_text(f"{type(exc).__name__}: {exc}\n")
-                else:
-                    np.savez_compressed(store / f"{cid}.district.npz", **row.pop("district"))
-                    _store(
-                        store / f"{cid}.json",
-                        {"id": cid, "grid": point, "result": row, "config": cfg},
-                    )
-                    (store / f"{cid}.error.txt").unlink(missing_ok=True)
-                bar.update()
-            bar.close()
-        finally:
-            client.close()
-            if cluster is not None:
-                cluster.close()
+        with dask_client(scheduler, workers) as client:
+            failed = run_cells(client, pending, store, progress, "ems sweep")
     table = collect(store, [c[0] for c in cells], list(grids))
     write_tables(table, list(grids), out)
     plot_sweep(table, list(grids), out / "scores.png")
@@ -242,6 +180,87 @@ def run_sweep(
             f"{len(failed)} cell(s) failed (see {store}/*.error.txt): {', '.join(failed)}"
         )
     return table
+
+
+@contextlib.contextmanager
+def dask_client(scheduler: str | None = None, workers: int | None = None):
+    """A Dask client: of the scheduler at ``scheduler``, else of a local cluster of ``workers``
+    single-threaded processes (default one per core), closed on exit.
+    """
+    from dask.distributed import Client, LocalCluster
+
+    cluster = None
+    if scheduler:
+        client = Client(scheduler)
+    else:
+        cluster = LocalCluster(
+            n_workers=workers or max(1, (os.cpu_count() or 1)),
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=None,
+            env={"OMP_NUM_THREADS": "1"},
+        )
+        client = Client(cluster)
+    try:
+        yield client
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def run_cells(client, pending, store: pathlib.Path, progress: bool = True, desc: str = "cells"):
+    """Run the (id, grid values, config) cells ``pending`` on ``client``, storing each finished
+    one as ``store/<id>.json`` at once; the ids of the cells that failed (``<id>.error.txt``).
+
+    The models the cells need are prepared first, one task per recipe.
+    """
+    from dask.distributed import as_completed
+
+    models = {}
+    for _, _, cfg in pending:  # one training per distinct model, before any cell needs it
+        models.setdefault(_model_key(cfg), cfg)
+    recipes = preparation_plan(list(models))
+    model_futures = client.map(
+        prepare_models, [[models[k] for k in keys] for keys in recipes], pure=False
+    )
+    for _ in tqdm(
+        as_completed(model_futures),
+        total=len(model_futures),
+        desc=f"{desc}: models",
+        unit="recipe",
+        disable=not progress,
+    ):
+        pass
+    by_key = {
+        key: path
+        for keys, paths in zip(recipes, client.gather(model_futures))
+        for key, path in zip(keys, paths)
+    }
+    futures = {}
+    for cid, point, cfg in pending:
+        cfg = {**cfg, "model_path": by_key[_model_key(cfg)]}
+        futures[client.submit(run_cell, cfg, pure=False, key=f"cell-{cid}-{time.time_ns()}")] = (
+            cid,
+            point,
+            cfg,
+        )
+    failed = []
+    bar = tqdm(total=len(futures), desc=desc, unit="cell", disable=not progress)
+    for future in as_completed(futures):
+        cid, point, cfg = futures[future]
+        try:
+            row = future.result()
+        except Exception as exc:  # a failed cell is reported and left unstored: a rerun retries it
+            failed.append(cid)
+            (store / f"{cid}.error.txt").write_text(f"{type(exc).__name__}: {exc}\n")
+        else:
+            np.savez_compressed(store / f"{cid}.district.npz", **row.pop("district"))
+            _store(store / f"{cid}.json", {"id": cid, "grid": point, "result": row, "config": cfg})
+            (store / f"{cid}.error.txt").unlink(missing_ok=True)
+        bar.update()
+    bar.close()
+    return failed
 
 
 def preparation_plan(keys: list[tuple]) -> list[list[tuple]]:

@@ -94,6 +94,28 @@ class ForecastSettings:
         below=True,
     )
     replay_bag: str = setting("", "forecast=replay: issue the forecasts recorded in this bag")
+    residual_rate: float = setting(
+        0.02,
+        "online correction: weight per day of each building's running residual per lead and "
+        "time of day; 0: off",
+        "",
+        0.0,
+        1.0,
+    )
+    recent_lags: int = setting(
+        3, "online correction: latest lead-1 errors each building regresses on; 0: off", "", 0
+    )
+    recent_forget: float = setting(
+        0.999,
+        "online correction: forgetting factor per step of that regression",
+        "",
+        0.0,
+        1.0,
+        above=True,
+    )
+    recent_ridge_kwh2: float = setting(
+        100.0, "online correction: ridge of that regression", "kWh^2", 0.0, above=True
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -137,6 +159,8 @@ SECTIONS = (RunSettings, ForecastSettings, PlanSettings)
 STEP_KEYS = ("start_step", "hours", "v_f", "v_o", "horizon", "adaptive_max_v")
 # the keys that name a run's data (ems_site.source.of_params): every node reading it declares them
 DATA_KEYS = ("site", "phase", "buildings", "district", "seed")
+# the forecast keys of the online corrections (ems_forecaster.factory.corrections_of)
+CORRECTION_KEYS = ("residual_rate", "recent_lags", "recent_forget", "recent_ridge_kwh2")
 """Keys counted in control steps; a value such as ``24h`` is hours, in the data's steps."""
 
 

@@ -16,6 +16,8 @@ serves alone.
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 
 from .model import HistoryArrays, NetLoadForecaster
@@ -117,6 +119,17 @@ class BlendedModel:
     def require_steps_per_hour(self, steps_per_hour: int) -> None:
         """Raise ValueError unless both models were trained for ``steps_per_hour``."""
         self.global_model.require_steps_per_hour(steps_per_hour)
+
+    @property
+    def corrections(self):
+        """The online corrections the blend applies (the global model's)."""
+        return self.global_model.corrections
+
+    def with_corrections(self, corrections) -> "BlendedModel":
+        """The same blend applying ``corrections`` online (on the global model)."""
+        blend = copy.copy(self)
+        blend.global_model = self.global_model.with_corrections(corrections)
+        return blend
 
     def new_correctors(self, n_buildings: int):
         """Fresh online corrections for a run, as the global model's (sized by the blend)."""

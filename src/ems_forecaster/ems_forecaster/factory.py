@@ -131,11 +131,15 @@ def make_forecast_service(params: dict, progress: bool = True, on_reload=None):
         from .blend import BlendedModel
 
         model = BlendedModel(model, blended_site_model(params, n_leads, seed, progress))
+    corrections = corrections_of(params)
+    model = model.with_corrections(corrections)
     steps_per_hour = 60 // step_minutes(params)
     online = OnlineForecaster(model, steps_per_hour=steps_per_hour)
     watcher = None
     if given and (mode == "point" or generator_name != "residual_trajectories"):
-        watcher = model_watcher(given, n_leads, steps_per_hour, model.exogenous_names, on_reload)
+        watcher = model_watcher(
+            given, n_leads, steps_per_hour, model.exogenous_names, on_reload, corrections
+        )
     if mode == "point":
         return ForecastService(
             online,
@@ -167,11 +171,24 @@ def make_forecast_service(params: dict, progress: bool = True, on_reload=None):
     )
 
 
-def model_watcher(path, n_leads: int, steps_per_hour: int, exogenous_names, on_reload=None):
+def corrections_of(params: dict):
+    """The online corrections the run's forecast settings choose (absent keys: their defaults)."""
+    from ems_core.settings import CORRECTION_KEYS, ForecastSettings
+
+    from .model import Corrections
+
+    default = ForecastSettings()
+    rate, lags, forget, ridge = (params.get(k, getattr(default, k)) for k in CORRECTION_KEYS)
+    return Corrections(float(rate), int(lags), float(forget), float(ridge))
+
+
+def model_watcher(
+    path, n_leads: int, steps_per_hour: int, exogenous_names, on_reload=None, corrections=None
+):
     """A :class:`~ems_forecaster.service.ModelWatcher` of the model file at ``path``: a new
     model there (``n_leads`` at least, this step and these exogenous columns) gets a fresh
     :class:`~ems_forecaster.online.OnlineForecaster` fed the old one's history (its online
-    corrections start again); None if the file cannot be watched.
+    corrections, ``corrections`` if given, start again); None if the file cannot be watched.
     """
     from . import store
     from .service import ModelWatcher
@@ -185,6 +202,8 @@ def model_watcher(path, n_leads: int, steps_per_hour: int, exogenous_names, on_r
                 f"exogenous_names: {list(model.exogenous_names)[:3]}..., the served model's "
                 f"{list(names)[:3]}..."
             )
+        if corrections is not None:
+            model = model.with_corrections(corrections)
         fresh = reloaded(model, steps_per_hour=steps_per_hour)
         history = getattr(old, "history", None)
         if history is not None and history.n_rows:

@@ -48,6 +48,7 @@ class ForecasterNode(Node):
                     "model_path",
                     "revision_blend",
                     "replay_bag",
+                    *settings.CORRECTION_KEYS,
                 ),
             ),
             on_reload=self.on_reload,

@@ -14,6 +14,8 @@ default): its features read a week of those rows, and it refuses to serve anothe
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import math
 from typing import Protocol
 
@@ -41,6 +43,33 @@ AR_FORGET = 0.999
 """Forgetting factor per origin of the :class:`RecentResidualTerm` least squares."""
 AR_RIDGE_KWH2 = 100.0
 """Ridge (kWh^2) of each building-lead regression of :class:`RecentResidualTerm`."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Corrections:
+    """The online corrections a run applies on top of the trained blend.
+
+    They are learned during the run, not in training, so a run chooses them (the forecast
+    settings ``residual_rate``, ``recent_*``) without a new model: :meth:`NetLoadForecaster.
+    with_corrections`. The model file records the ones it was made with (its residual library,
+    if any, was measured with those); these defaults are those.
+    """
+
+    rate: float = ADAPT_STEP_KWH  # ResidualCorrector's weight per day; 0: off
+    lags: int = AR_LAGS  # RecentResidualTerm's lead-1 residuals; 0: off
+    forget: float = AR_FORGET  # its forgetting factor per origin
+    ridge: float = AR_RIDGE_KWH2  # its ridge, kWh^2
+
+    def __post_init__(self):
+        checks = (
+            ("rate", 0.0 <= self.rate <= 1.0, "in [0, 1]"),
+            ("lags", self.lags >= 0, ">= 0"),
+            ("forget", 0.0 < self.forget <= 1.0, "in (0, 1]"),
+            ("ridge", self.ridge > 0.0 or self.lags == 0, "> 0"),
+        )
+        for name, ok, rule in checks:
+            if not ok:
+                raise ValueError(f"corrections: {name} must be {rule}, got {getattr(self, name)}")
 
 
 def load_level(load: np.ndarray, origins, *, steps_per_hour: int = 1) -> np.ndarray:
@@ -251,6 +280,7 @@ class NetLoadForecaster:
         self.adapt_kind = str(adapt_kind)
         self.ar_lags = int(ar_lags)
         self.ar_forget = float(ar_forget)
+        self.ar_ridge = AR_RIDGE_KWH2  # a run's choice (Corrections), not the model file's
         self.exogenous_names: tuple[str, ...] | None = None
         self.boosters: list[lgb.Booster] = []
         self.linear: list[LinearModel] = []
@@ -469,6 +499,18 @@ class NetLoadForecaster:
         """Whether an online correction is on (residual level or recent errors)."""
         return self.adapt_step > 0 or self.ar_lags > 0
 
+    @property
+    def corrections(self) -> Corrections:
+        """The online corrections this model applies."""
+        return Corrections(self.adapt_step, self.ar_lags, self.ar_forget, self.ar_ridge)
+
+    def with_corrections(self, corrections: Corrections) -> "NetLoadForecaster":
+        """The same trained model (shared boosters) applying ``corrections`` online."""
+        model = copy.copy(self)
+        model.adapt_step, model.ar_lags = float(corrections.rate), int(corrections.lags)
+        model.ar_forget, model.ar_ridge = float(corrections.forget), float(corrections.ridge)
+        return model
+
     def new_correctors(self, n_buildings: int):
         """Fresh (ResidualCorrector | None, RecentResidualTerm | None) for a run."""
         corrector = (
@@ -483,7 +525,9 @@ class NetLoadForecaster:
             else None
         )
         recent = (
-            RecentResidualTerm(n_buildings, self.n_leads, self.ar_lags, self.ar_forget)
+            RecentResidualTerm(
+                n_buildings, self.n_leads, self.ar_lags, self.ar_forget, self.ar_ridge
+            )
             if self.ar_lags > 0
             else None
         )
