@@ -19,10 +19,8 @@ import argparse
 import json
 import pathlib
 import sys
-import time
 
 import numpy as np
-import scipy.optimize
 from rosbags.rosbag2 import Reader
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "tests"))
@@ -30,7 +28,7 @@ from ems_core.settings import SPECS  # noqa: E402
 from ems_optimizer.factory import SWITCHING_WEIGHT  # noqa: E402
 from ems_optimizer.fhc import FhcProblem  # noqa: E402
 from ems_sim.bag import ems_typestore  # noqa: E402
-from reference_lp import build_reference_lp  # noqa: E402
+from reference_lp import timed_reference  # noqa: E402
 
 DEFAULT_MODEL_EFFICIENCY = SPECS["model_efficiency"].default  # what the optimiser plans with
 
@@ -81,25 +79,8 @@ def main() -> None:
 
     refs = {}  # method -> (ms, objectives)
     for method in ("highs", "highs-ipm"):
-        ms, obj = [], []
-        for inst in insts:
-            lp = build_reference_lp(
-                inst["soc0"],
-                inst["capacity"],
-                inst["nominal_power"],
-                inst["efficiency"],
-                inst["forecast"],
-                inst["weights"],
-                inst["price"],
-                inst["carbon"],
-                inst["prev_district_net"],
-                SWITCHING_WEIGHT,
-                True,
-            )
-            t0 = time.perf_counter()
-            res = scipy.optimize.linprog(**lp, method=method)
-            ms.append(1e3 * (time.perf_counter() - t0))
-            obj.append(res.fun)
+        timed = [timed_reference(inst, method, SWITCHING_WEIGHT) for inst in insts]
+        ms, obj = [t[0] for t in timed], [t[1] for t in timed]
         refs[method] = (ms, obj)
     best = min(refs, key=lambda m: np.median(refs[m][0]))
     highs_ms, highs_obj = refs[best]

@@ -23,10 +23,8 @@ import argparse
 import pathlib
 import resource
 import sys
-import time
 
 import numpy as np
-import scipy.optimize
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "tests"))
 from ems_core.settings import SPECS  # noqa: E402
@@ -34,7 +32,7 @@ from ems_optimizer.factory import SWITCHING_WEIGHT  # noqa: E402
 from ems_optimizer.fhc import FhcProblem  # noqa: E402
 from ems_site.district import tile  # noqa: E402
 from ems_site.source import community_data  # noqa: E402
-from reference_lp import build_reference_lp  # noqa: E402
+from reference_lp import timed_reference  # noqa: E402
 
 DEFAULT_MODEL_EFFICIENCY = SPECS["model_efficiency"].default  # what the optimiser plans with
 
@@ -71,22 +69,7 @@ def instances(data, n_scenarios: int, horizon: int, count: int, seed: int):
 
 def reference(inst) -> tuple[float, float]:
     """(ms, objective) of the plain LP by HiGHS's interior point."""
-    lp = build_reference_lp(
-        inst["soc0"],
-        inst["capacity"],
-        inst["nominal_power"],
-        inst["efficiency"],
-        inst["forecast"],
-        inst["weights"],
-        inst["price"],
-        inst["carbon"],
-        inst["prev_district_net"],
-        SWITCHING_WEIGHT,
-        True,
-    )
-    t0 = time.perf_counter()
-    res = scipy.optimize.linprog(**lp, method="highs-ipm")
-    return 1e3 * (time.perf_counter() - t0), float(res.fun)
+    return timed_reference(inst, "highs-ipm", SWITCHING_WEIGHT)
 
 
 def peak_mb() -> float:

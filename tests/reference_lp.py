@@ -101,6 +101,34 @@ def reference_lp(*args) -> float:
     return res.fun
 
 
+def timed_reference(inst: dict, method: str = "highs-ipm", switching_weight: float = 0.5):
+    """(ms, objective) of the plain LP of a benchmark instance (the FHC's inputs by name:
+    ``soc0``, ``capacity``, ``nominal_power``, ``efficiency``, ``forecast``, ``weights``,
+    ``price``, ``carbon``, ``prev_district_net``) by scipy's HiGHS ``method``, switching costs on.
+    """
+    import time
+
+    lp = build_reference_lp(
+        inst["soc0"],
+        inst["capacity"],
+        inst["nominal_power"],
+        inst["efficiency"],
+        inst["forecast"],
+        inst["weights"],
+        inst["price"],
+        inst["carbon"],
+        inst["prev_district_net"],
+        switching_weight,
+        True,
+    )
+    t0 = time.perf_counter()
+    res = scipy.optimize.linprog(**lp, method=method)
+    ms = 1e3 * (time.perf_counter() - t0)
+    if res.status != 0:
+        raise RuntimeError(f"HiGHS {method}: {res.message}")
+    return ms, float(res.fun)
+
+
 def _sparse(rows, nx):
     i = [r for r, row in enumerate(rows) for _ in row]
     j = [col for row in rows for col in row]

@@ -122,7 +122,9 @@ def test_residual_trajectories_reject_bad_input():
 
 @pytest.fixture(scope="module")
 def two_lead_library():
-    return fit_residual_library(NetLoadForecaster(2, seed=0, **SMALL), phase="1", progress=False)
+    return fit_residual_library(
+        NetLoadForecaster(2, seed=0, **SMALL), phase="1", progress=False, workers=2
+    )
 
 
 def test_library_is_cross_fitted_one_building_out(tmp_path, two_lead_library):
@@ -160,8 +162,9 @@ def test_a_shorter_library_is_cut_from_stored_folds_and_equals_a_fresh_fit(
     tmp_path, two_lead_library
 ):
     folds = tmp_path / "folds"
+    # trained one by one; the fixture's folds were trained in worker processes
     three = fit_residual_library(
-        NetLoadForecaster(3, seed=0, **SMALL), phase="1", progress=False, folds=folds
+        NetLoadForecaster(3, seed=0, **SMALL), phase="1", progress=False, folds=folds, workers=1
     )
     stored = sorted(folds.iterdir())
     assert [p.name for p in stored] == [f"without_Building_{k}.model.zip" for k in range(1, 6)]
@@ -171,7 +174,8 @@ def test_a_shorter_library_is_cut_from_stored_folds_and_equals_a_fresh_fit(
     )
     assert [p.stat().st_mtime_ns for p in stored] == stamps  # nothing trained again
     np.testing.assert_array_equal(cut.origins, two_lead_library.origins)
-    np.testing.assert_array_equal(cut.residuals, two_lead_library.residuals)  # bit for bit
+    # bit for bit: cut or not, in processes or not
+    np.testing.assert_array_equal(cut.residuals, two_lead_library.residuals)
     assert three.residuals.shape[2] == 3
     without_1 = {"phase": "1", "buildings": [f"Building_{k}" for k in range(2, 6)], "hours": 8760}
     recipe = store.recipe(NetLoadForecaster(2, seed=0, **SMALL))

@@ -20,9 +20,13 @@ in-process, any v_F).
 
 from __future__ import annotations
 
+import concurrent.futures
 import hashlib
 import json
+import multiprocessing
+import os
 import pathlib
+import tempfile
 import zipfile
 
 import numpy as np
@@ -163,7 +167,7 @@ def make_generator(
 
 
 def fit_residual_library(
-    model, phase: str = "1", progress: bool = True, folds=None
+    model, phase: str = "1", progress: bool = True, folds=None, workers: int | None = None
 ) -> ResidualLibrary:
     """Cross-fit the in-sample error trajectories of ``model``'s recipe, one building out at a
     time.
@@ -174,8 +178,12 @@ def fit_residual_library(
     folder where those fold models are kept and looked up; one with more leads is cut to
     ``model``'s (the same model, see :func:`ems_forecaster.store.truncated`), so the libraries of
     every lead count of a sweep share one cross-fitting.
+
+    The missing fold models are trained in ``workers`` processes at once (default: one per core;
+    in a daemonic process, such as a Dask worker, one after the other). Each training is
+    single-threaded with a fixed seed, so the folds are the same bits either way.
     """
-    from ems_sim.dataset import EXOGENOUS_COLUMNS, load_phase
+    from ems_sim.dataset import load_phase
 
     from . import store
     from .training import describe
@@ -188,30 +196,68 @@ def fit_residual_library(
     origins = np.arange(WINDOW, n_rows - leads + 1)
     out = np.empty((origins.size, n_buildings, leads))
     level = load_level(load, origins)  # [O, B]
-    for k in tqdm(
-        range(n_buildings), desc="residual library (building out)", disable=not progress
-    ):
-        others = [b for b in range(n_buildings) if b != k]
-        training = describe(data.select([data.building_ids[b] for b in others]))
-        name = f"without_{data.building_ids[k]}{store.SUFFIX}"
-        stored = pathlib.Path(folds) / name if folds else None
-        fold = store.find(stored, leads, store.recipe(model), training) if stored else None
-        if fold is None:
-            fold = model.unfitted_copy().fit(
-                load[:, others],
-                solar[:, others],
-                exog,
-                EXOGENOUS_COLUMNS,
-                progress=False,
-                training=training,
-            )
-            if stored is not None:
-                stored.parent.mkdir(parents=True, exist_ok=True)
-                store.save(fold, stored)
-        forecast = fold.predict_origins(load[:, [k]], solar[:, [k]], exog, origins, leads)[:, 0]
-        actual = net[origins[:, None] + np.arange(leads), k]
-        out[:, k] = (actual - forecast) / level[:, k, None]
+    with tempfile.TemporaryDirectory(prefix="ems-folds-") as scratch:
+        where = pathlib.Path(folds) if folds else pathlib.Path(scratch)
+        jobs = []  # (building, others, training, stored path) of every fold
+        for k in range(n_buildings):
+            others = [b for b in range(n_buildings) if b != k]
+            training = describe(data.select([data.building_ids[b] for b in others]))
+            stored = where / f"without_{data.building_ids[k]}{store.SUFFIX}"
+            jobs.append((k, others, training, stored))
+        found = {k: store.find(p, leads, store.recipe(model), t) for k, _, t, p in jobs}
+        missing = [job for job in jobs if found[job[0]] is None]
+        if missing:
+            where.mkdir(parents=True, exist_ok=True)
+            train = [
+                (model.settings(), load[:, o], solar[:, o], exog, t, str(p))
+                for _, o, t, p in missing
+            ]
+            for _ in tqdm(
+                _map_folds(train, workers),
+                total=len(train),
+                desc="residual library (building out)",
+                disable=not progress,
+            ):
+                pass
+        for k, _, training, stored in jobs:
+            fold = found[k]
+            if fold is None:
+                fold = store.find(stored, leads, store.recipe(model), training)
+            if fold is None:
+                raise RuntimeError(f"residual library: fold model {stored} was not written")
+            forecast = fold.predict_origins(load[:, [k]], solar[:, [k]], exog, origins, leads)
+            actual = net[origins[:, None] + np.arange(leads), k]
+            out[:, k] = (actual - forecast[:, 0]) / level[:, k, None]
     return ResidualLibrary(origins, out)
+
+
+def _fit_fold(settings, load, solar, exog, training, path) -> str:
+    """Train one fold model with ``settings`` and save it to ``path`` (a worker's task)."""
+    from ems_sim.dataset import EXOGENOUS_COLUMNS
+
+    from . import store
+    from .model import NetLoadForecaster
+
+    fold = NetLoadForecaster.from_settings(settings).fit(
+        load, solar, exog, EXOGENOUS_COLUMNS, progress=False, training=training
+    )
+    store.save(fold, path)
+    return path
+
+
+def _map_folds(tasks, workers: int | None):
+    """Run :func:`_fit_fold` on each task, in processes where allowed; yields as they end."""
+    workers = min(len(tasks), workers or os.cpu_count() or 1)
+    if workers <= 1 or multiprocessing.current_process().daemon:
+        for task in tasks:
+            yield _fit_fold(*task)
+        return
+    context = multiprocessing.get_context("spawn")  # no fork of a process with threads
+    with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context) as pool:
+        for future in concurrent.futures.as_completed(
+            [pool.submit(_fit_fold, *task) for task in tasks]
+        ):
+            yield future.result()
 
 
 def folds_path(model, model_path, phase: str = "1") -> pathlib.Path:
