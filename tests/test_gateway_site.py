@@ -321,16 +321,11 @@ def test_a_week_of_a_15_minute_site_through_the_gateway(site, tmp_path):
         return np.sum(prices[:, 0] * np.maximum(net, 0) - prices[:, 1] * np.maximum(-net, 0))
 
     assert metrics["cost"] == pytest.approx(cost(district) / cost(base), rel=1e-9)
-    # the metrics node said the same online; its report on the last observation may come after
-    # the gateway closed its bag, and then the bag's last report is one step short
+    # the metrics node said the same online: the gateway waited for its report on the last
+    # observation (metrics_drain_s) before it closed the bag
     saved = json.loads((offline / "metrics.json").read_text())
-    last = obs[-1].step
-    if saved["online_step"] == last:
-        assert metrics["differ_from_online"] == [], metrics
-    else:
-        assert saved["online_step"] == last - 1, saved["online_step"]
-        for key in ("cost", "carbon", "score"):
-            assert saved["online"][key] == pytest.approx(saved["offline"][key], rel=5e-3)
+    assert saved["online_step"] == obs[-1].step, saved["online_step"]
+    assert metrics["differ_from_online"] == [], metrics
 
     # the report: figures on the site's local time
     figures = tmp_path / "figures"

@@ -37,7 +37,7 @@ from ems_core import contract, settings
 from ems_core.contract import FORECAST, GATEWAY_EVENT, METRICS, OBSERVATION, PLAN
 from ems_core.node import spin
 from ems_core.plans import PlanBook, validate_plan
-from ems_msgs.msg import BatteryPlan, CommunityObservation, GatewayEvent
+from ems_msgs.msg import BatteryPlan, CommunityObservation, GatewayEvent, MetricsReport
 from ems_sim.bag import BagRecorder, offered_qos_of
 from ems_site import format as site_format
 from ems_site.providers import for_site
@@ -81,6 +81,7 @@ PARAMETERS = [
     ("bag_dir", ""),
     ("bag_split_hours", 0),
     ("autostart", True),
+    ("metrics_drain_s", 10.0),
 ]
 SUCCESS, FAILURE, ERROR = (
     TransitionCallbackReturn.SUCCESS,
@@ -147,6 +148,8 @@ class GatewayNode(LifecycleNode):
         self.plan_lock = threading.Lock()
         self.loop: threading.Thread | None = None
         self.stop_loop = threading.Event()
+        self.metrics_seen = threading.Condition()  # a metrics report arrived (drain_metrics)
+        self.last_metrics_step = -1
         self.finished = threading.Event()  # the process should end: run_hours, shutdown, a crash
         self.failed = False
         self.hours_closed = 0
@@ -234,8 +237,11 @@ class GatewayNode(LifecycleNode):
         if self.recorder:  # records every message
             self.topic_subs += [
                 contract.subscription(self, t, lambda raw, t=t: self.record(t, raw), raw=True)
-                for t in (PLAN.name, FORECAST.name, METRICS.name)
+                for t in (PLAN.name, FORECAST.name)
             ]
+            self.topic_subs.append(
+                contract.subscription(self, METRICS.name, self.on_metrics, raw=True)
+            )
 
         timing = (
             float(prm["modbus_timeout_s"]),
@@ -414,6 +420,27 @@ class GatewayNode(LifecycleNode):
             )
 
     # -- output ------------------------------------------------------------------------------
+    def on_metrics(self, raw: bytes) -> None:
+        """Record a metrics report and note its step (the drain before the bag closes)."""
+        self.record(METRICS.name, raw)
+        with self.metrics_seen:
+            self.last_metrics_step = deserialize_message(raw, MetricsReport).step
+            self.metrics_seen.notify_all()
+
+    def drain_metrics(self, step: int) -> None:
+        """Wait (``metrics_drain_s`` at most) for the metrics report on observation ``step``, so
+        the bag closes with it; not when no metrics node is there or no bag is open.
+        """
+        drain = float(self.params["metrics_drain_s"])
+        if not self.recorder or drain <= 0 or not self.count_publishers(METRICS.name):
+            return
+        with self.metrics_seen:
+            done = self.metrics_seen.wait_for(lambda: self.last_metrics_step >= step, drain)
+        if not done:
+            self.get_logger().warning(
+                f"no metrics report on hour {step} within {drain:g} s: the bag closes without it"
+            )
+
     def record(self, topic: str, raw: bytes) -> None:
         """Write a serialised message to the bag, if one is open."""
         recorder = self.recorder
@@ -508,6 +535,7 @@ class GatewayNode(LifecycleNode):
                 self.hours_closed += 1
                 if run_hours and self.hours_closed >= run_hours:
                     self.get_logger().info(f"{run_hours} hour boundaries run: stopping")
+                    self.drain_metrics(boundary - 1)
                     self.finished.set()
                     return
             self.control_tick()
