@@ -94,33 +94,39 @@ def build_reference_lp(soc0, cap, power, eta, yhat, w, price, carbon, prev, lam,
     )
 
 
-def reference_lp(*args) -> float:
-    """The optimum of ``build_reference_lp(*args)`` by scipy's HiGHS."""
-    res = scipy.optimize.linprog(**build_reference_lp(*args), method="highs")
+INSTANCE_KEYS = (
+    "soc0",
+    "capacity",
+    "nominal_power",
+    "efficiency",
+    "forecast",
+    "weights",
+    "price",
+    "carbon",
+    "prev_district_net",
+)
+"""The FHC's inputs by name (``FhcProblem.solve``), in ``build_reference_lp``'s order."""
+
+
+def instance_lp(inst: dict, lam: float, curve: bool = True) -> dict:
+    """``build_reference_lp`` of an FHC instance (a dict of INSTANCE_KEYS)."""
+    return build_reference_lp(*(inst[k] for k in INSTANCE_KEYS), lam, curve)
+
+
+def reference_lp(inst: dict, lam: float, curve: bool = True) -> float:
+    """The optimum of an FHC instance's plain LP by scipy's HiGHS."""
+    res = scipy.optimize.linprog(**instance_lp(inst, lam, curve), method="highs")
     assert res.status == 0, res.message
     return res.fun
 
 
-def timed_reference(inst: dict, method: str = "highs-ipm", switching_weight: float = 0.5):
-    """(ms, objective) of the plain LP of a benchmark instance (the FHC's inputs by name:
-    ``soc0``, ``capacity``, ``nominal_power``, ``efficiency``, ``forecast``, ``weights``,
-    ``price``, ``carbon``, ``prev_district_net``) by scipy's HiGHS ``method``, switching costs on.
+def timed_reference(inst: dict, method: str = "highs-ipm", lam: float = 0.5):
+    """(ms, objective) of an FHC instance's plain LP by scipy's HiGHS ``method``, switching
+    weight ``lam``, power curve on.
     """
     import time
 
-    lp = build_reference_lp(
-        inst["soc0"],
-        inst["capacity"],
-        inst["nominal_power"],
-        inst["efficiency"],
-        inst["forecast"],
-        inst["weights"],
-        inst["price"],
-        inst["carbon"],
-        inst["prev_district_net"],
-        switching_weight,
-        True,
-    )
+    lp = instance_lp(inst, lam)
     t0 = time.perf_counter()
     res = scipy.optimize.linprog(**lp, method=method)
     ms = 1e3 * (time.perf_counter() - t0)

@@ -61,19 +61,7 @@ def test_matches_reference_lp(seed, lam, curve, solver):
     sol = FhcProblem(B, H, N, switching_weight=lam, solver=solver, power_curve=curve).solve(**inst)
     assert sol.status == "optimal"
     assert sol.energy_kwh.shape == sol.soc_kwh.shape == (B, H)
-    ref = reference_lp(
-        inst["soc0"],
-        inst["capacity"],
-        inst["nominal_power"],
-        inst["efficiency"],
-        inst["forecast"],
-        inst["weights"],
-        inst["price"],
-        inst["carbon"],
-        inst["prev_district_net"],
-        lam,
-        curve,
-    )
+    ref = reference_lp(inst, lam, curve)
     assert sol.objective == pytest.approx(ref, rel=1e-6, abs=1e-9)
     assert_feasible(sol, inst, curve)
 
@@ -173,18 +161,6 @@ def test_full_scale_stochastic_instance_matches_reference_lp():
     inst["weights"] = np.full(N, 1.0 / N)
     sol = FhcProblem(B, H, N, switching_weight=0.5, solver="piqp").solve(**inst)
     assert sol.status == "optimal"
-    ref = reference_lp(
-        inst["soc0"],
-        inst["capacity"],
-        inst["nominal_power"],
-        inst["efficiency"],
-        inst["forecast"],
-        inst["weights"],
-        inst["price"],
-        inst["carbon"],
-        inst["prev_district_net"],
-        0.5,
-        True,
-    )
+    ref = reference_lp(inst, 0.5)
     assert sol.objective == pytest.approx(ref, rel=1e-6)
     assert_feasible(sol, inst, True)
