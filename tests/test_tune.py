@@ -124,6 +124,8 @@ def test_search_picks_each_step_s_lowest_score_stores_resumes_and_runs_phase_3_o
     assert params["horizon"] == chosen["horizon"] and params["phase"] == "3"
     assert (out / "trials.csv").read_text().count("\n") == len(table) + 1
     assert (out / "search.png").stat().st_size > 10_000
+    md = (out / "search.md").read_text().splitlines()
+    assert len(md) == len(table) + 2 and sum("**" in line for line in md) == 1
 
     # run again: nothing is rerun
     kept = {p: p.stat().st_mtime_ns for p in (out / "trials").glob("*.json")}
@@ -148,21 +150,24 @@ def test_search_picks_each_step_s_lowest_score_stores_resumes_and_runs_phase_3_o
 
 
 # ---------------------------------------------------------------- the corrections are run keys
-def test_correction_defaults_are_the_model_s_and_are_declared():
+def test_a_run_s_corrections_are_its_keys_and_checked():
     spec = settings.SPECS
-    default = Corrections()
-    assert (
+    run_default = Corrections(
         spec["residual_rate"].default,
         spec["recent_lags"].default,
         spec["recent_forget"].default,
         spec["recent_ridge_kwh2"].default,
-    ) == (default.rate, default.lags, default.forget, default.ridge)
-    assert corrections_of({}) == default
-    assert corrections_of({"residual_rate": "0", "recent_lags": 1}) == Corrections(0.0, 1)
+    )
+    assert corrections_of({}) == run_default
+    assert corrections_of({"residual_rate": "0", "recent_lags": 1}) == Corrections(
+        0.0, 1, run_default.forget, run_default.ridge
+    )
     for bad in ({"residual_rate": 1.5}, {"recent_forget": 0.0}, {"recent_lags": -1}):
         with pytest.raises(ValueError, match="corrections"):
             corrections_of(bad)
     assert set(settings.CORRECTION_KEYS) <= set(settings.SPECS)
+    # the run's defaults were chosen on phase 2; a model file still records its own
+    assert run_default == Corrections(0.01, 3, 0.999, 10.0) != Corrections()
 
 
 def _forecasts(params, steps):
@@ -202,5 +207,8 @@ def test_a_run_s_corrections_change_the_forecast_not_the_model(small_model):
     # the service applies the run's keys
     a = _forecasts(params, 400)
     b = _forecasts({**params, "residual_rate": 0.0, "recent_lags": 0}, 400)
-    c = _forecasts({**params, **dict(zip(settings.CORRECTION_KEYS, (0.02, 3, 0.999, 100.0)))}, 400)
+    keys = settings.CORRECTION_KEYS
+    c = _forecasts({**params, **dict(zip(keys, (0.01, 3, 0.999, 10.0)))}, 400)
+    d = _forecasts({**params, **dict(zip(keys, (0.02, 3, 0.999, 100.0)))}, 400)
     assert np.array_equal(a, c) and a.shape == b.shape and not np.allclose(a, b)
+    assert not np.allclose(a, d)  # the model's own corrections forecast otherwise

@@ -32,14 +32,14 @@
     revision_blend: 0.0
     # forecast=replay: issue the forecasts recorded in this bag
     replay_bag: ""
-    # online correction: weight per day of each building's running residual per lead and time of day; 0: off (>= 0; <= 1)
-    residual_rate: 0.02
+    # online correction: weight per day of each building's running residual per lead and time of day (chosen on phase 2 by ems tune); 0: off (>= 0; <= 1)
+    residual_rate: 0.01
     # online correction: latest lead-1 errors each building regresses on; 0: off (>= 0)
     recent_lags: 3
     # online correction: forgetting factor per step of that regression (> 0; <= 1)
     recent_forget: 0.999
-    # online correction: ridge of that regression [kWh^2] (> 0)
-    recent_ridge_kwh2: 100.0
+    # online correction: ridge of that regression (chosen on phase 2 by ems tune) [kWh^2] (> 0)
+    recent_ridge_kwh2: 10.0
     # re-optimisation (commitment) period, <= v_f and <= horizon [steps] (>= 1)
     v_o: 1
     # optimiser horizon H; 24h: in hours [steps] (>= 1)

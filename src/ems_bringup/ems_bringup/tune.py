@@ -8,8 +8,9 @@ study score, the incumbent on a tie. Passes repeat until one changes nothing (``
 
 Every trial is stored at once (``trials/<id>.json``, its id made of the tuned values), so a
 killed search run again reruns nothing it has. The output folder gets ``trials.csv`` (every
-trial in the order run, with the step of the search that ran it), ``search.json``, ``search.png``
-and ``params.yaml``: the config with the chosen values, ready for ``ems run --config``.
+trial in the order run, with the step of the search that ran it), ``search.md`` (the same as a
+table), ``search.json``, ``search.png`` and ``params.yaml``: the config with the chosen values,
+ready for ``ems run --config``.
 
 Phase 3 is the test set: the search refuses it, and ``final_phases`` runs the chosen settings
 once per phase (``final/phase_<p>.json``; run again, the stored result is read, not rerun while
@@ -204,6 +205,9 @@ class Search:
         )
         (self.out / "params.yaml").write_text(params_text(params, header))
         plot_search(table, list(self.space), chosen, self.phase, self.out / "search.png")
+        (self.out / "search.md").write_text(
+            search_markdown(table, list(self.space), chosen, self.phase)
+        )
 
     def final(self, chosen: dict, phases, scheduler=None, workers=None, progress=True) -> dict:
         """Run the chosen settings once on each of ``phases``; {phase: result row}.
@@ -238,6 +242,19 @@ class Search:
         return doc
 
 
+def search_markdown(table: pd.DataFrame, keys: list[str], chosen: dict, phase: str) -> str:
+    """Every trial as a Markdown table, in the order run; the chosen one in bold."""
+    head = ["pass", "step", *keys, f"phase {phase} score", "cost", "carbon", "grid", "MAE"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for _, row in table.iterrows():
+        mark = "**" if all(row[k] == chosen[k] for k in keys) else ""
+        cells = [str(row["pass"]), str(row["step"]), *(f"{row[k]:g}" for k in keys)]
+        cells.append(f"{mark}{row['study_score']:.5f}{mark}")
+        cells += [f"{row[k]:.4f}" for k in ("cost", "carbon", "grid", "mae")]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def challenge_score(scores: dict) -> float:
     """The challenge's weighting: 0.2 S(phase 1) + 0.3 S(phase 2) + 0.5 S(phase 3)."""
     return float(sum(w * float(scores[p]) for p, w in CHALLENGE_WEIGHTS.items()))
@@ -254,8 +271,9 @@ def _plain(value):
 
 
 def plot_search(table: pd.DataFrame, keys: list[str], chosen: dict, phase: str, path) -> None:
-    """One panel per tuned key (score against its values, the chosen one marked) and the best
-    score so far against the trial number.
+    """One panel per tuned key (score against its candidates, the others held where the search
+    held them, one line per pass; the chosen values ringed) and the best score so far against
+    the trial number.
     """
     import matplotlib
 
@@ -264,16 +282,14 @@ def plot_search(table: pd.DataFrame, keys: list[str], chosen: dict, phase: str, 
 
     fig, axes = plt.subplots(1, len(keys) + 1, figsize=(3.2 * (len(keys) + 1), 3.2), dpi=110)
     for ax, key in zip(axes, keys):
-        rows = table[table["step"] == key]
-        if rows.empty:
-            rows = table
-        labels = [str(v) for v in rows[key]]
-        ax.plot(range(len(rows)), rows["study_score"], "o-", color="tab:blue")
-        for i, (value, score) in enumerate(zip(rows[key], rows["study_score"])):
-            if value == chosen[key]:
-                ax.plot(i, score, "o", ms=11, mfc="none", color="tab:red")
-        ax.set_xticks(range(len(rows)), labels, rotation=45, ha="right", fontsize=7)
-        ax.set_title(key, fontsize=9)
+        others = [k for k in keys if k != key]
+        for n, step in table[table["step"] == key].groupby("pass"):
+            held = step.iloc[0][others]
+            line = table[(table[others] == held).all(axis=1)].sort_values(key)
+            hit = line[(line[keys] == pd.Series(chosen)[keys]).all(axis=1)]
+            ax.plot(_axis(line[key], ax), line["study_score"], "o-", label=f"pass {n}")
+            ax.plot(_axis(hit[key], ax), hit["study_score"], "o", ms=12, mfc="none", c="r")
+        ax.set_xlabel(key, fontsize=8)
         ax.grid(alpha=0.3)
     axes[0].set_ylabel(f"phase {phase} score (lower is better)")
     best = np.minimum.accumulate(table["study_score"].to_numpy())
@@ -282,6 +298,23 @@ def plot_search(table: pd.DataFrame, keys: list[str], chosen: dict, phase: str, 
     axes[-1].set_title("best so far", fontsize=9)
     axes[-1].grid(alpha=0.3)
     fig.suptitle(f"ems tune on phase {phase}: every trial (chosen: red ring)", fontsize=10)
+    if table["pass"].max() > 1:
+        axes[0].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def _axis(values: pd.Series, ax) -> np.ndarray:
+    """The x positions of a key's values: the numbers themselves, else (text, booleans) their
+    rank among the panel's labels, which label the ticks.
+    """
+    if pd.api.types.is_numeric_dtype(values) and not pd.api.types.is_bool_dtype(values):
+        return values.to_numpy(dtype=float)
+    labels = getattr(ax, "_ems_labels", [])
+    for value in map(str, values):
+        if value not in labels:
+            labels.append(value)
+    ax._ems_labels = labels
+    ax.set_xticks(range(len(labels)), labels, fontsize=7)
+    return np.array([labels.index(str(v)) for v in values], dtype=float)

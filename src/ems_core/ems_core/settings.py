@@ -95,9 +95,9 @@ class ForecastSettings:
     )
     replay_bag: str = setting("", "forecast=replay: issue the forecasts recorded in this bag")
     residual_rate: float = setting(
-        0.02,
+        0.01,
         "online correction: weight per day of each building's running residual per lead and "
-        "time of day; 0: off",
+        "time of day (chosen on phase 2 by ems tune); 0: off",
         "",
         0.0,
         1.0,
@@ -114,7 +114,11 @@ class ForecastSettings:
         above=True,
     )
     recent_ridge_kwh2: float = setting(
-        100.0, "online correction: ridge of that regression", "kWh^2", 0.0, above=True
+        10.0,
+        "online correction: ridge of that regression (chosen on phase 2 by ems tune)",
+        "kWh^2",
+        0.0,
+        above=True,
     )
 
 

@@ -50,9 +50,9 @@ class Corrections:
     """The online corrections a run applies on top of the trained blend.
 
     They are learned during the run, not in training, so a run chooses them (the forecast
-    settings ``residual_rate``, ``recent_*``) without a new model: :meth:`NetLoadForecaster.
-    with_corrections`. The model file records the ones it was made with (its residual library,
-    if any, was measured with those); these defaults are those.
+    settings ``residual_rate``, ``recent_*``, whose defaults were chosen on phase 2) without a new
+    model: :meth:`NetLoadForecaster.with_corrections`. These defaults are what a model file
+    records as made with (its residual library's folds run with them); they are not a run's.
     """
 
     rate: float = ADAPT_STEP_KWH  # ResidualCorrector's weight per day; 0: off
