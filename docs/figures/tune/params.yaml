@@ -1,4 +1,4 @@
-# chosen by `ems tune` on phase 2 (score 0.80651, 12 trials; /work/tune/p2/trials.csv); phase 3 was not run in the search
+# chosen by `ems tune` on phase 2 (score 0.80651, 12 trials: trials.csv beside this file); phase 3 was not run in the search
 /**:
   ros__parameters:
     site: ''

@@ -201,7 +201,7 @@ class Search:
         params = {**load_config(self.config, self.sets), **chosen}
         header = (
             f"chosen by `ems tune` on phase {self.phase} (score {best:.5f}, {len(table)} "
-            f"trials; {self.out / 'trials.csv'}); phase 3 was not run in the search"
+            "trials: trials.csv beside this file); phase 3 was not run in the search"
         )
         (self.out / "params.yaml").write_text(params_text(params, header))
         plot_search(table, list(self.space), chosen, self.phase, self.out / "search.png")
