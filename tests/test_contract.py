@@ -35,6 +35,12 @@ def test_a_node_that_joins_late_gets_only_the_newest_plan(ros_context):
     subscription(
         late, PLAN.name, lambda m: everything.append(m.origin_step)
     )  # a recorder's reader
+    # let the backlog land before anything is taken from the readers' queues: a callback run
+    # while it is still arriving (a loaded machine) would take an older plan first
+    deadline = time.monotonic() + 10.0
+    while pub.get_subscription_count() < 2 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.5)
     assert spin_until(executor, lambda: got and len(everything) == 5)
     spin_until(executor, lambda: False, 0.5)  # anything else on its way
     assert got == [4]

@@ -23,7 +23,7 @@ from rclpy.serialization import serialize_message
 
 from ems_forecaster import retrain as rt
 from ems_forecaster import store
-from ems_forecaster.factory import make_forecast_service
+from ems_forecaster.factory import corrections_of, make_forecast_service
 from ems_forecaster.online import OnlineForecaster
 from ems_forecaster.retrain import RetrainOutcome as Outcome
 from ems_msgs.msg import CommunityObservation
@@ -435,7 +435,8 @@ def test_the_forecaster_picks_up_a_swapped_model_without_a_restart(sites, live, 
     row = next(rows)
     issued = feed(service, row)
     assert service.watcher.reloads == 1 and heard[-1][0] and "reloaded" in heard[-1][1]
-    fresh = OnlineForecaster(new_model, steps_per_hour=4)
+    # the reloaded model serves with the run's online corrections, not the file's own
+    fresh = OnlineForecaster(new_model.with_corrections(corrections_of(params)), steps_per_hour=4)
     window = max(new_model.window, LEADS)
     for r in range(row - window + 1, row + 1):
         fresh.observe(
