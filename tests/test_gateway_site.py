@@ -262,8 +262,9 @@ def test_a_week_of_a_15_minute_site_through_the_gateway(site, tmp_path):
     # What the meters counted is the site's own load and PV (register resolution: 1 Wh). In
     # accelerated time a boundary read late (a busy 2-core machine: tens to hundreds of ms of a
     # 400 ms step) moves energy across the boundary, from one step into the one before: on an
-    # idle machine most steps are exact, under load within a slice or two, and over the run
-    # nothing is lost.
+    # idle machine most steps are exact, under load within a slice or two, and inside the run
+    # nothing is lost. Only the run's two ends can leak: the first step may lose part of itself
+    # to the step before the window, the last may gain part of the step after it.
     k = np.array([o.step - 1 for o in obs[1:]])
     load = np.array([o.non_shiftable_load_kwh for o in obs[1:]])
     solar = np.array([o.solar_generation_kwh for o in obs[1:]])
@@ -276,10 +277,13 @@ def test_a_week_of_a_15_minute_site_through_the_gateway(site, tmp_path):
     truth = data.non_shiftable_load_kwh[k]
     assert np.mean(np.abs(solar - data.solar_generation_kwh[k]) < 0.01) > 0.5
     assert np.all(np.abs(load - truth).mean(axis=0) < 0.3 * truth.mean(axis=0))
-    np.testing.assert_allclose(load.sum(axis=0), truth.sum(axis=0), rtol=1e-3)
-    np.testing.assert_allclose(
-        solar.sum(axis=0), data.solar_generation_kwh[k].sum(axis=0), rtol=1e-3, atol=0.05
-    )
+    edges = data.non_shiftable_load_kwh[k[0]] + data.non_shiftable_load_kwh[k[-1] + 1]
+    off = np.abs(load.sum(axis=0) - truth.sum(axis=0))
+    assert np.all(off <= edges + 1e-3 * truth.sum(axis=0)), (off, edges)
+    solar_edges = data.solar_generation_kwh[k[0]] + data.solar_generation_kwh[k[-1] + 1] + 0.05
+    solar_sum = data.solar_generation_kwh[k].sum(axis=0)
+    off = np.abs(solar.sum(axis=0) - solar_sum)
+    assert np.all(off <= solar_edges + 1e-3 * solar_sum), (off, solar_edges)
 
     # Plans were applied: the measured energy of step k follows plan k's first step. Not to the
     # Wh: in accelerated time plan k lands ~70 ms into a 400 ms step (the old plan serves until
