@@ -71,6 +71,18 @@ def test_phase_3_is_refused_and_the_data_is_the_search_s(tmp_path):
     assert r.returncode == 2 and "test set" in r.stderr and "Traceback" not in r.stderr
 
 
+def test_a_site_is_refused_and_the_space_is_not_changed(tmp_path):
+    from test_site import make_site
+
+    space = {"model_efficiency": [0.9, "0.95"]}
+    search = Search(space, tmp_path / "out", sets=SHORT)
+    assert space == {"model_efficiency": [0.9, "0.95"]}  # the caller's, as given
+    assert search.space == {"model_efficiency": [0.9, 0.95]}  # the search's, coerced
+    site = make_site(tmp_path / "site")
+    with pytest.raises(ConfigError, match="site: .* no validation phases"):
+        Search(space, tmp_path / "out2", sets={"site": str(site), "hours": 30})
+
+
 def test_challenge_weighting_by_hand():
     assert CHALLENGE_WEIGHTS == {"1": 0.2, "2": 0.3, "3": 0.5}
     assert challenge_score({"1": 0.8, "2": 0.9, "3": 1.0}) == pytest.approx(

@@ -32,7 +32,9 @@ from .sweep import cell_id, collect, dask_client, run_cells
 TEST_PHASE = "3"
 VALIDATION_PHASES = ("1", "2")
 # the keys that say what the search runs on; the space cannot move them
-DATA_KEYS = ("site", "phase", "buildings", "district", "start_step", "hours")
+FIXED_KEYS = ("site", "phase", "buildings", "district", "start_step", "hours")
+# of those, the ones the search itself sets (--phase; all of the phase's buildings)
+SEARCH_SETS = ("phase", "buildings")
 # the challenge's weighting of its three phases (buildings 1-5, 6-10, 11-17)
 CHALLENGE_WEIGHTS = {"1": 0.2, "2": 0.3, "3": 0.5}
 
@@ -57,7 +59,7 @@ def read_space(path) -> dict[str, list]:
         key = str(key)
         if key not in KEYS:
             raise ConfigError(f"{key}: unknown key in {path} (known: {', '.join(KEYS)})")
-        if key in DATA_KEYS:
+        if key in FIXED_KEYS:
             raise ConfigError(f"{key}: {path} cannot tune the data a search runs on")
         if not isinstance(values, list) or not values:
             raise ConfigError(f"{key}: {path} needs a non-empty list of values")
@@ -103,14 +105,22 @@ class Search:
         if passes < 1:
             raise ConfigError(f"--passes: must be >= 1, got {passes}")
         sets = dict(sets or {})
-        for key in DATA_KEYS[1:3]:
+        for key in SEARCH_SETS:
             if key in sets:
                 raise ConfigError(f"{key}: set by the search (--phase), not with --set")
-        self.space, self.phase, self.passes = space, check_phase(phase), int(passes)
+        self.phase, self.passes = check_phase(phase), int(passes)
         self.config, self.sets = config, sets
         self.base = load_config(config, {**sets, "phase": self.phase, "buildings": ""})
-        for key, values in space.items():  # each candidate coerced and checked beside the base
-            space[key] = list(dict.fromkeys(self.config_of({key: v})[key] for v in values))
+        if self.base["site"]:
+            raise ConfigError(
+                f"site: {self.base['site']} has no validation phases; ems tune chooses on a "
+                "CityLearn phase (compare settings on a site's own window with ems sweep)"
+            )
+        self.space = {  # each candidate coerced and checked beside the base (a copy)
+            key: list(dict.fromkeys(self.config_of({key: v})[key] for v in values))
+            for key, values in space.items()
+        }
+        self._scores: dict[str, float] = {}
         self.out = pathlib.Path(out)
         self.store = self.out / "trials"
         self.log: list[dict] = []  # every trial asked for, in order: id, pass, key, values
@@ -123,8 +133,10 @@ class Search:
         )
 
     def score(self, tid: str) -> float:
-        """The stored study score of a trial."""
-        return float(collect(self.store, [tid], []).iloc[0]["study_score"])
+        """The stored study score of a trial (read once)."""
+        if tid not in self._scores:
+            self._scores[tid] = float(collect(self.store, [tid], []).iloc[0]["study_score"])
+        return self._scores[tid]
 
     def run(self, scheduler=None, workers=None, progress: bool = True) -> dict:
         """Search; the chosen values (also written to the folder's files)."""
@@ -283,12 +295,13 @@ def plot_search(table: pd.DataFrame, keys: list[str], chosen: dict, phase: str, 
     fig, axes = plt.subplots(1, len(keys) + 1, figsize=(3.2 * (len(keys) + 1), 3.2), dpi=110)
     for ax, key in zip(axes, keys):
         others = [k for k in keys if k != key]
+        labels = []  # the panel's text values, in order of appearance
         for n, step in table[table["step"] == key].groupby("pass"):
             held = step.iloc[0][others]
             line = table[(table[others] == held).all(axis=1)].sort_values(key)
             hit = line[(line[keys] == pd.Series(chosen)[keys]).all(axis=1)]
-            ax.plot(_axis(line[key], ax), line["study_score"], "o-", label=f"pass {n}")
-            ax.plot(_axis(hit[key], ax), hit["study_score"], "o", ms=12, mfc="none", c="r")
+            ax.plot(_axis(line[key], ax, labels), line["study_score"], "o-", label=f"pass {n}")
+            ax.plot(_axis(hit[key], ax, labels), hit["study_score"], "o", ms=12, mfc="none", c="r")
         ax.set_xlabel(key, fontsize=8)
         ax.grid(alpha=0.3)
     axes[0].set_ylabel(f"phase {phase} score (lower is better)")
@@ -305,16 +318,14 @@ def plot_search(table: pd.DataFrame, keys: list[str], chosen: dict, phase: str, 
     plt.close(fig)
 
 
-def _axis(values: pd.Series, ax) -> np.ndarray:
+def _axis(values: pd.Series, ax, labels: list) -> np.ndarray:
     """The x positions of a key's values: the numbers themselves, else (text, booleans) their
-    rank among the panel's labels, which label the ticks.
+    rank among the panel's ``labels`` (extended in place), which label the ticks.
     """
     if pd.api.types.is_numeric_dtype(values) and not pd.api.types.is_bool_dtype(values):
         return values.to_numpy(dtype=float)
-    labels = getattr(ax, "_ems_labels", [])
     for value in map(str, values):
         if value not in labels:
             labels.append(value)
-    ax._ems_labels = labels
     ax.set_xticks(range(len(labels)), labels, fontsize=7)
     return np.array([labels.index(str(v)) for v in values], dtype=float)
