@@ -9,11 +9,15 @@ import scipy.optimize
 import scipy.sparse
 
 
-def build_reference_lp(soc0, cap, power, eta, yhat, w, price, carbon, prev, lam, curve):
+def build_reference_lp(
+    soc0, cap, power, eta, yhat, w, price, carbon, prev, lam, curve, peak_weight=0.0, peak_ref=None
+):
     """The FHC LP (no epsilon) as matrices for linprog,
-    built loop by loop from docs/design.md section 5."""
+    built loop by loop from docs/design.md section 5. With ``peak_weight`` > 0 it adds the peak
+    term: scenario k pays peak_weight * w_k * max(0, max_t (D_kt - M_t)) / max_t |M_t| over the
+    hours t with a finite reference M_t = peak_ref[t]."""
     N, B, H = yhat.shape
-    n = {"c": B * H, "d": B * H, "s": B * H, "up": N * H, "ue": N * B * H, "ur": N * H}
+    n = {"c": B * H, "d": B * H, "s": B * H, "up": N * H, "ue": N * B * H, "ur": N * H, "uk": N}
     off = dict(zip(n, np.cumsum([0] + list(n.values()))))
     nx = sum(n.values())
 
@@ -34,6 +38,9 @@ def build_reference_lp(soc0, cap, power, eta, yhat, w, price, carbon, prev, lam,
 
     def ur(k, t):
         return off["ur"] + k * H + t
+
+    def uk(k):
+        return off["uk"] + k
 
     def nonzero(v):
         return v if abs(v) >= 1e-12 else 1.0
@@ -84,10 +91,21 @@ def build_reference_lp(soc0, cap, power, eta, yhat, w, price, carbon, prev, lam,
                         row[d(b, t - 1)] = sign
                 A_ub.append(row)
                 b_ub.append(-sign * (dist[t] - (dist[t - 1] if t else prev)))
+        # the peak: D_kt - M_t <= uk, D = dist + sum_b (c - d), for the hours with a reference
+        active = [t for t in range(H) if peak_ref is not None and np.isfinite(peak_ref[t])]
+        scale = nonzero(max([abs(peak_ref[t]) for t in active], default=0.0))
+        cost[uk(k)] = peak_weight * w[k] / scale
+        for t in active if peak_weight else []:
+            row = {uk(k): -1.0}
+            for b in range(B):
+                row[c(b, t)] = 1.0
+                row[d(b, t)] = -1.0
+            A_ub.append(row)
+            b_ub.append(peak_ref[t] - dist[t])
     bounds = (
         [(0, power[b]) for b in range(B) for _ in range(H)] * 2
         + [(0, cap[b]) for b in range(B) for _ in range(H)]
-        + [(0, None)] * (n["up"] + n["ue"] + n["ur"])
+        + [(0, None)] * (n["up"] + n["ue"] + n["ur"] + n["uk"])
     )
     return dict(
         c=cost, A_ub=_sparse(A_ub, nx), b_ub=b_ub, A_eq=_sparse(A_eq, nx), b_eq=b_eq, bounds=bounds
@@ -108,14 +126,17 @@ INSTANCE_KEYS = (
 """The FHC's inputs by name (``FhcProblem.solve``), in ``build_reference_lp``'s order."""
 
 
-def instance_lp(inst: dict, lam: float, curve: bool = True) -> dict:
-    """``build_reference_lp`` of an FHC instance (a dict of INSTANCE_KEYS)."""
-    return build_reference_lp(*(inst[k] for k in INSTANCE_KEYS), lam, curve)
+def instance_lp(inst: dict, lam: float, curve: bool = True, peak_weight: float = 0.0) -> dict:
+    """``build_reference_lp`` of an FHC instance (a dict of INSTANCE_KEYS, and ``peak_ref``
+    if ``peak_weight`` > 0)."""
+    peak = (peak_weight, inst.get("peak_ref"))
+    return build_reference_lp(*(inst[k] for k in INSTANCE_KEYS), lam, curve, *peak)
 
 
-def reference_lp(inst: dict, lam: float, curve: bool = True) -> float:
+def reference_lp(inst: dict, lam: float, curve: bool = True, peak_weight: float = 0.0) -> float:
     """The optimum of an FHC instance's plain LP by scipy's HiGHS."""
-    res = scipy.optimize.linprog(**instance_lp(inst, lam, curve), method="highs")
+    lp = instance_lp(inst, lam, curve, peak_weight)
+    res = scipy.optimize.linprog(**lp, method="highs")
     assert res.status == 0, res.message
     return res.fun
 

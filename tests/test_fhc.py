@@ -66,6 +66,57 @@ def test_matches_reference_lp(seed, lam, curve, solver):
     assert_feasible(sol, inst, curve)
 
 
+@pytest.mark.parametrize("seed", range(8))
+@pytest.mark.parametrize("solver", ["ipopt", "piqp"])
+def test_peak_term_matches_reference_lp(seed, solver):
+    """The peak term against the reference's rows, with references that bind, that do not, and
+    hours left out of the term (a window that has not started)."""
+    rng = np.random.default_rng(100 + seed)
+    B, H, N = int(rng.integers(1, 5)), int(rng.integers(2, 13)), int(rng.integers(1, 5))
+    inst = random_instance(rng, B, H, N)
+    district = inst["forecast"].sum(axis=1)
+    ref = np.full(H, np.quantile(district, rng.uniform(0.3, 1.0)) + rng.choice([0.0, 2.0]))
+    ref[int(rng.integers(1, H + 1)) :] = np.inf
+    inst["peak_ref"] = ref
+    weight = float(rng.choice([0.3, 3.0, 30.0]))
+    sol = FhcProblem(B, H, N, switching_weight=0.5, solver=solver, peak_weight=weight).solve(
+        **inst
+    )
+    assert sol.status == "optimal"
+    expected = reference_lp(inst, 0.5, peak_weight=weight)
+    assert sol.objective == pytest.approx(expected, rel=1e-6, abs=1e-9)
+    assert expected > reference_lp(inst, 0.5) - 1e-9  # the term can only add
+    assert_feasible(sol, inst, True)
+
+
+def test_a_heavy_peak_term_shaves_the_peak():
+    """A large weight lowers the district's planned peak against the plan without the term."""
+    rng = np.random.default_rng(7)
+    B, H = 3, 24
+    inst = random_instance(rng, B, H, 1)
+    inst["soc0"] = inst["capacity"]  # full batteries: energy to shave with
+    inst["forecast"] = np.abs(inst["forecast"])
+    inst["forecast"][0, :, 18] += 4.0  # an evening peak
+    district = inst["forecast"][0].sum(axis=0)
+    plain = FhcProblem(B, H, 1, solver="piqp").solve(**inst)
+    inst["peak_ref"] = np.full(H, np.median(district))
+    shaved = FhcProblem(B, H, 1, solver="piqp", peak_weight=100.0).solve(**inst)
+    peak = [(district + s.energy_kwh.sum(axis=0)).max() for s in (plain, shaved)]
+    assert peak[1] < peak[0] - 0.5, peak
+
+
+def test_peak_term_without_references_changes_nothing():
+    rng = np.random.default_rng(3)
+    inst = random_instance(rng, 2, 6, 3)
+    plain = FhcProblem(2, 6, 3, solver="piqp").solve(**inst)
+    with_term = FhcProblem(2, 6, 3, solver="piqp", peak_weight=5.0).solve(**inst)
+    assert with_term.objective == pytest.approx(plain.objective, rel=1e-7)
+    with pytest.raises(ValueError, match="peak_ref"):
+        FhcProblem(2, 6, 3, solver="piqp", peak_weight=5.0).solve(**inst, peak_ref=[1.0] * 5)
+    with pytest.raises(ValueError, match="peak_weight"):
+        FhcProblem(2, 6, 3, peak_weight=-1.0)
+
+
 @pytest.mark.parametrize("solver", ["ipopt", "piqp"])
 def test_reuse_matches_fresh_build(solver):
     rng = np.random.default_rng(123)

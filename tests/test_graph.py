@@ -22,13 +22,18 @@ WINDOW = ["--set", f"start_step={min(2000, 8760 - HOURS)}", "--set", f"hours={HO
 
 
 SCENARIOS = ["--set", "generator=gaussian_proportional", "--set", "n_scenarios=8"]
+# the planner's options that keep state or reshape the forecast: in the node as in process
+PLANNER_OPTIONS = ["--set", "plan_scenarios=3", "--set", "peak_weight=1.0"]
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("forecast", ["perfect", "point", "scenarios"])
+@pytest.mark.parametrize("forecast", ["perfect", "point", "scenarios", "scenarios+options"])
 def test_graph_equals_inproc(tmp_path, forecast, small_model):
+    options = forecast.endswith("+options")
+    forecast = forecast.removesuffix("+options")
     extra = ["--set", f"forecast={forecast}", "--set", f"model_path={small_model}"]
     extra += SCENARIOS if forecast == "scenarios" else []
+    extra += PLANNER_OPTIONS if options else []
     ems("run", "--mode", "graph", "--out", str(tmp_path / "graph"), "--quiet", *WINDOW, *extra)
     ems("run", "--mode", "inproc", "--out", str(tmp_path / "inproc"), "--quiet", *WINDOW, *extra)
     g = pd.read_csv(tmp_path / "graph" / "timeseries.csv")

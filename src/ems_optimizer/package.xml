@@ -11,6 +11,7 @@
   <exec_depend>python3-casadi-pip</exec_depend>
   <exec_depend>ems_core</exec_depend>
   <exec_depend>ems_site</exec_depend>
+  <exec_depend>ems_metrics</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <export>
     <build_type>ament_python</build_type>

@@ -50,6 +50,10 @@
     solver: "piqp"
     # one-way efficiency the FHC plans with (sqrt 0.83: CityLearn's below 30 % of rated power); 0: the square root of the community's round trip (>= 0; <= 1)
     model_efficiency: 0.9110434
+    # scenarios each solve plans with, selected from the forecast's (fast forward selection, weights moved to the nearest kept); 0: all (>= 0)
+    plan_scenarios: 0
+    # weight of the FHC's peak term (a new load-factor-window peak, relative); 0: off (>= 0)
+    peak_weight: 0.0
     # plant-aware FHC: re-solves with the plan's power-dependent efficiency; 0: off (>= 0)
     plant_iterations: 0
     # a solve slower than this is not applied (the fallback acts); 0: no budget [s] (>= 0)

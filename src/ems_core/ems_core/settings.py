@@ -139,6 +139,19 @@ class PlanSettings:
         0.0,
         1.0,
     )
+    plan_scenarios: int = setting(
+        0,
+        "scenarios each solve plans with, selected from the forecast's (fast forward "
+        "selection, weights moved to the nearest kept); 0: all",
+        "",
+        0,
+    )
+    peak_weight: float = setting(
+        0.0,
+        "weight of the FHC's peak term (a new load-factor-window peak, relative); 0: off",
+        "",
+        0.0,
+    )
     plant_iterations: int = setting(
         0, "plant-aware FHC: re-solves with the plan's power-dependent efficiency; 0: off", "", 0
     )

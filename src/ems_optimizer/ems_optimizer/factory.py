@@ -4,9 +4,11 @@ from __future__ import annotations
 
 from ems_core import settings
 from ems_core.schedule import ReplanSchedule
-from ems_site.source import step_minutes
+from ems_metrics.kpis import load_factor_window
+from ems_site.source import of_params, step_minutes
 
 from .fhc import FhcProblem
+from .peak import RunningPeaks
 from .planner import Planner
 
 SWITCHING_WEIGHT = 0.5  # the study's lambda
@@ -24,10 +26,17 @@ def make_planner(params: dict, n_buildings: int) -> Planner:
     problem = FhcProblem(
         n_buildings=n_buildings,
         horizon=cfg["horizon"],
-        n_scenarios=cfg["n_scenarios"] if cfg["forecast"] == "scenarios" else 1,
+        n_scenarios=planned_scenarios(cfg),
         switching_weight=SWITCHING_WEIGHT if cfg["switching_costs"] else 0.0,
         solver=cfg["solver"],
+        peak_weight=cfg["peak_weight"],
     )
+    step_hours = step_minutes(params) / 60.0
+    peaks = None
+    if cfg["peak_weight"]:  # the windows the metrics score the load factor over
+        labels = of_params(params).window_labels() if cfg["site"] else None
+        window = load_factor_window(step_hours) if labels is None else None
+        peaks = RunningPeaks(cfg["start_step"], window, labels)
     return Planner(
         problem,
         ReplanSchedule.for_run(cfg["start_step"], cfg["v_o"]),
@@ -36,5 +45,13 @@ def make_planner(params: dict, n_buildings: int) -> Planner:
         cfg["adaptive_revision_kwh"],
         cfg["adaptive_max_v"],
         cfg["solve_budget_s"],
-        step_minutes(params) / 60.0,
+        step_hours,
+        peaks,
+        cfg["plan_scenarios"],
     )
+
+
+def planned_scenarios(cfg: dict) -> int:
+    """How many scenarios each solve of a (checked) config has."""
+    n = cfg["n_scenarios"] if cfg["forecast"] == "scenarios" else 1
+    return min(n, cfg["plan_scenarios"]) if cfg["plan_scenarios"] else n

@@ -9,6 +9,10 @@ The scenario mean of the objective is a sum of convex piecewise-linear functions
   cost,    hour t:         sum_s k_p[s] p_t max(0, Y[s, t] + X_t)
   carbon,  building b, t:  sum_s k_e[s] e_t max(0, yhat[s, b, t] + x[b, t])    x = c - d
   ramping, hour t:         sum_s k_r[s] |dY[s, t] + X_t - X_{t-1}|
+  peak (optional):         sum_s k_k[s] max(0, max_t (Y[s, t] + X_t - M_t))
+The peak term stands for the load-factor KPI, which no hourly term sees: M_t is the highest
+district net consumption measured so far in hour t's load-factor window (peak.py), so only a new
+peak costs, by how much it rises relative to M.
 Each such function with N breakpoints is exactly the maximum of its N + 1 affine pieces
 (`pwl_pieces`), so one epigraph variable with N + 1 rows per function replaces the one epigraph
 variable per scenario of the plain LP: the solver's KKT systems keep the size of one schedule
@@ -20,6 +24,7 @@ Decision vector x = [c, d, soc, X, u_p, u_e, u_r] (each flattened row-major from
   u_p        (H,)    epigraph of the cost function of hour t
   u_e        (B, H)  epigraph of the carbon function of building b in hour t
   u_r        (H,)    epigraph of the ramping function of hour t (only if lambda > 0)
+  u_k        (N,)    scenario s's rise of the window's peak (only if peak_weight > 0)
 Without switching costs the ramp epigraph is left out: a variable with no cost and no upper
 bound would send an interior-point solver's barrier term to infinity.
 """
@@ -103,6 +108,7 @@ class FhcProblem:
         solver: str = "ipopt",
         epsilon: float = 1e-7,
         power_curve: bool = True,
+        peak_weight: float = 0.0,
     ):
         if solver not in SOLVERS:
             raise ValueError(f"solver: expected one of {SOLVERS}, got {solver!r}")
@@ -112,13 +118,16 @@ class FhcProblem:
             raise ValueError(
                 f"switching_weight: expected a finite value >= 0, got {switching_weight}"
             )
+        if not (np.isfinite(peak_weight) and peak_weight >= 0):
+            raise ValueError(f"peak_weight: expected a finite value >= 0, got {peak_weight}")
         if not (np.isfinite(epsilon) and epsilon > 0):
             raise ValueError(f"epsilon: expected a finite value > 0, got {epsilon}")
         B, H, N = n_buildings, horizon, n_scenarios
         self.n_buildings, self.horizon, self.n_scenarios = B, H, N
         self.switching_weight = float(switching_weight)
         self.solver, self.epsilon, self.power_curve = solver, float(epsilon), power_curve
-        ramp = self.switching_weight > 0
+        self.peak_weight = float(peak_weight)
+        ramp, peak = self.switching_weight > 0, self.peak_weight > 0
 
         # Parameter vector, in this order; `solve` fills it from the same names. Pieces j = 1..N
         # of the cost and carbon functions (piece 0 is u >= 0, a bound); all N + 1 of the ramp's.
@@ -134,6 +143,8 @@ class FhcProblem:
         }
         if ramp:
             self._p_sizes.update(ramp_slope=H * (N + 1), ramp_icpt=H * (N + 1))
+        if peak:  # rows X_t + (Y[s, t] - M_t) - u_k[s] <= 0, cost k_k[s] u_k[s]
+            self._p_sizes.update(peak_icpt=N * H, peak_cost=N)
         p = ca.SX.sym("p", sum(self._p_sizes.values()))
         par, i = {}, 0
         for name, size in self._p_sizes.items():
@@ -152,7 +163,7 @@ class FhcProblem:
         def epigraph(u, n):
             return ca.vec(ca.repmat(u, 1, n).T)
 
-        x_sizes = [B * H] * 3 + [H, H, B * H] + ([H] if ramp else [])
+        x_sizes = [B * H] * 3 + [H, H, B * H] + ([H] if ramp else []) + ([N] if peak else [])
         x = ca.SX.sym("x", sum(x_sizes))
         parts = ca.vertsplit(x, list(np.cumsum([0] + x_sizes)))
         c, d, soc = (mat(v, B, H) for v in parts[:3])
@@ -177,6 +188,11 @@ class FhcProblem:
             )  # X[:-1] of a 1-vector is not empty
             g_le += [pieces(step, "ramp", N + 1) - epigraph(u_r, N + 1)]
             f += ca.sum1(u_r)
+        if peak:
+            u_k = parts[-1]
+            rise = ca.repmat(X.T, N, 1) + mat(par["peak_icpt"], N, H) - ca.repmat(u_k, 1, H)
+            g_le += [ca.vec(rise.T)]
+            f += ca.dot(par["peak_cost"], u_k)
         g = ca.vertcat(*g_eq, *g_le)
         n_eq = B * H + H
         self._lbg = np.concatenate([np.zeros(n_eq), np.full(g.numel() - n_eq, -np.inf)])
@@ -205,6 +221,7 @@ class FhcProblem:
             self.solver,
             self.epsilon,
             self.power_curve,
+            self.peak_weight,
         )
 
     def solve(
@@ -218,16 +235,18 @@ class FhcProblem:
         price,
         carbon,
         prev_district_net: float,
+        peak_ref=None,
     ) -> FhcSolution:
         """Plan the next `horizon` hours.
 
         forecast[s, b, t] is scenario s's uncontrollable net load of building b in hour t (kWh);
         weights[s] > 0 its weight in the objective (1/N for equiprobable scenarios);
         price and carbon >= 0; prev_district_net the last measured district net consumption
-        (the ramp before hour 0). soc0 is clipped into [0, capacity]: capacity fade can leave
-        SOC a hair above capacity. efficiency is one-way, per building (B,) or per building and
-        hour (B, H) (a plant-aware planner's power-dependent efficiency). A solver failure is
-        reported in `status`, never raised.
+        (the ramp before hour 0). peak_ref[t] is M_t of the peak term, the window's measured
+        peak so far; inf (or None for all hours) leaves hour t out of it. soc0 is clipped into
+        [0, capacity]: capacity fade can leave SOC a hair above capacity. efficiency is one-way,
+        per building (B,) or per building and hour (B, H) (a plant-aware planner's
+        power-dependent efficiency). A solver failure is reported in `status`, never raised.
         """
         B, H, N = self.n_buildings, self.horizon, self.n_scenarios
         soc0, capacity, power = (
@@ -246,6 +265,9 @@ class FhcProblem:
         weights = _array("weights", weights, (N,))
         price, carbon = _array("price", price, (H,)), _array("carbon", carbon, (H,))
         prev = float(_array("prev_district_net", prev_district_net, ()))
+        ref = np.full(H, np.inf) if peak_ref is None else np.array(peak_ref, dtype=float)
+        if ref.shape != (H,) or np.any(np.isnan(ref)) or np.any(ref == -np.inf):
+            raise ValueError(f"peak_ref: expected {H} values, finite or inf, got {ref}")
         _positive("capacity", capacity)
         _positive("nominal_power", power)
         _positive("weights", weights)
@@ -273,6 +295,12 @@ class FhcProblem:
             values["ramp_slope"], values["ramp_icpt"] = pwl_pieces(2.0 * k_r, steps, first=True)
             values["ramp_slope"] -= k_r.sum()
             values["ramp_icpt"] -= (steps @ k_r)[:, None]
+        if "peak_cost" in self._p_sizes:
+            base_k = peak_base(ref)
+            # an hour out of the term gets a reference it can never reach (X <= sum of power)
+            out = district.max() + power.sum() + 1.0
+            values["peak_icpt"] = district - np.where(np.isfinite(ref), ref, out)
+            values["peak_cost"] = self.peak_weight * weights / base_k
         p = np.concatenate([np.asarray(values[k], float).ravel() for k in self._p_sizes])
         ubx = np.full(self._nx, np.inf)
         ubx[: 2 * B * H] = np.tile(np.repeat(power, H), 2)
@@ -297,6 +325,9 @@ class FhcProblem:
             weights
             @ (terms[0] / base_p + terms[1] / base_e + self.switching_weight * terms[2] / base_r)
         )
+        if self.peak_weight:
+            rise = (forecast.sum(axis=1) + energy.sum(axis=0) - ref).max(axis=1, initial=0.0)
+            objective += self.peak_weight * float(weights @ rise) / peak_base(ref)
         return FhcSolution(energy, soc, objective, status, solve_time, self.solver)
 
 
@@ -326,6 +357,13 @@ def lp_terms(net: np.ndarray, price: np.ndarray, carbon: np.ndarray, prev_distri
     emissions = np.maximum(0.0, carbon * net).sum(axis=(1, 2))
     steps = np.diff(district, axis=1, prepend=prev_district_net)
     return cost, emissions, np.abs(steps).sum(axis=1)
+
+
+def peak_base(peak_ref: np.ndarray) -> float:
+    """The peak term's scale: the largest |M_t| of the hours in it (1 if none or all 0)."""
+    active = np.abs(peak_ref[np.isfinite(peak_ref)])
+    base = float(active.max()) if active.size else 0.0
+    return base if base >= 1e-12 else 1.0
 
 
 def _array(name, value, shape):

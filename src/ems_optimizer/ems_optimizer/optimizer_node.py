@@ -61,6 +61,8 @@ class OptimizerNode(Node):
                 "n_scenarios",
                 "forecast",
                 "model_efficiency",
+                "peak_weight",
+                "plan_scenarios",
                 "plant_iterations",
                 "solve_budget_s",
                 "adaptive_revision_kwh",

@@ -18,7 +18,9 @@ from ems_core.schedule import ReplanSchedule
 from ems_core.status import SolveStatus, is_optimal
 
 from .fhc import FhcProblem, FhcSolution
+from .peak import RunningPeaks
 from .plant import one_way_efficiency
+from .reduction import forward_selection
 
 
 @dataclasses.dataclass(frozen=True)
@@ -120,6 +122,12 @@ class Planner:
     revised by more than theta (the largest change of the district's expected net load), or the
     plan is ``adaptive_max_v`` hours old; otherwise it re-issues the current plan from this hour
     (solver "committed"), i.e. the commitment grows while the forecasts hold still.
+
+    With a peak term in ``problem`` (peak_weight > 0), ``peaks`` keeps the measured window peaks
+    it is priced against; every state is taken into it, re-plan hour or not.
+
+    ``plan_scenarios`` = K > 0 plans a forecast of more scenarios with K of them (reduction.py:
+    fast forward selection over the planning window, weights moved to the nearest kept one).
     """
 
     def __init__(
@@ -132,8 +140,18 @@ class Planner:
         adaptive_max_v: int = 12,
         solve_budget_s: float = 0.0,
         step_hours: float = 1.0,
+        peaks: RunningPeaks | None = None,
+        plan_scenarios: int = 0,
     ):
         v_o = schedule.v_o
+        if problem.peak_weight and peaks is None:
+            raise ValueError("peaks: a problem with a peak term needs the running window peaks")
+        self.peaks = peaks
+        if plan_scenarios < 0:
+            raise ValueError(
+                f"plan_scenarios: expected 0 (all) or a count >= 1, got {plan_scenarios}"
+            )
+        self.plan_scenarios = int(plan_scenarios)
         if not step_hours > 0:
             raise ValueError(f"step_hours: must be > 0, got {step_hours}")
         self.step_hours = float(step_hours)
@@ -234,6 +252,8 @@ class Planner:
 
     def on_state(self, state: PlanningState) -> PlanResult | None:
         """Take the community's state at a replan hour; a plan once its forecast is there too."""
+        if self.peaks is not None:
+            self.peaks.observe(state.step - 1, state.previous_district_net_kwh)
         if not self.is_replan_step(state.step):
             return None
         self._check_horizon(state)
@@ -268,10 +288,8 @@ class Planner:
         self.last_planned_step = state.step
         lead = state.step - forecast.origin_step
         h = self.horizon
-        n = forecast.scenarios.shape[0]
-        if n not in self._problems:
-            self._problems[n] = self.problem.with_scenarios(n)
         scenarios = forecast.scenarios[:, :, lead : lead + h]
+        weights = forecast.weights
         district = None
         if self.adaptive_revision_kwh:  # only adaptive commitment compares forecasts
             district = forecast.weights @ scenarios.sum(
@@ -281,7 +299,13 @@ class Planner:
             kept = self._keep_committed(state.step, district)
             if kept is not None:
                 return kept
-        solution = self._solve(self._problems[n], state, scenarios, forecast.weights)
+        if self.plan_scenarios:
+            chosen, weights = forward_selection(scenarios, weights, self.plan_scenarios)
+            scenarios = scenarios[chosen]
+        n = scenarios.shape[0]
+        if n not in self._problems:
+            self._problems[n] = self.problem.with_scenarios(n)
+        solution = self._solve(self._problems[n], state, scenarios, weights)
         status = solution.status
         if is_optimal(status) and 0 < self.solve_budget_s < solution.solve_time_s:
             status = SolveStatus.OVER_BUDGET.with_detail(
@@ -336,6 +360,7 @@ class Planner:
         spent, best = 0.0, None
         # the LP is in kWh per step: a battery moves at most its rating x the step per step
         rating = state.nominal_power_kw * self.step_hours
+        peak_ref = self.peaks.reference(state.step, h) if problem.peak_weight else None
         for _ in range(1 + self.plant_iterations):
             solution = problem.solve(
                 soc0=state.soc_kwh,
@@ -347,6 +372,7 @@ class Planner:
                 price=state.price_per_kwh[:h],
                 carbon=state.carbon_kg_per_kwh[:h],
                 prev_district_net=state.previous_district_net_kwh,
+                peak_ref=peak_ref,
             )
             spent += solution.solve_time_s
             if not is_optimal(solution.status):
