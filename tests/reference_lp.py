@@ -10,12 +10,26 @@ import scipy.sparse
 
 
 def build_reference_lp(
-    soc0, cap, power, eta, yhat, w, price, carbon, prev, lam, curve, peak_weight=0.0, peak_ref=None
+    soc0,
+    cap,
+    power,
+    eta,
+    yhat,
+    w,
+    price,
+    carbon,
+    prev,
+    lam,
+    curve,
+    peak_weight=0.0,
+    peak_ref=None,
+    terminal_value=0.0,
 ):
     """The FHC LP (no epsilon) as matrices for linprog,
     built loop by loop from docs/design.md section 5. With ``peak_weight`` > 0 it adds the peak
     term: scenario k pays peak_weight * w_k * max(0, max_t (D_kt - M_t)) / max_t |M_t| over the
-    hours t with a finite reference M_t = peak_ref[t]."""
+    hours t with a finite reference M_t = peak_ref[t]. With ``terminal_value`` f > 0 each kWh left
+    in battery b at the end earns f * eta_b * (1/H) sum_t sum_k w_k (p_t / bp_k + e_t / be_k)."""
     N, B, H = yhat.shape
     n = {"c": B * H, "d": B * H, "s": B * H, "up": N * H, "ue": N * B * H, "ur": N * H, "uk": N}
     off = dict(zip(n, np.cumsum([0] + list(n.values()))))
@@ -61,11 +75,13 @@ def build_reference_lp(
                     A_ub.append(row)
                     b_ub.append(power[b] * (4.2 - (4.0 * soc0[b] / cap[b] if t == 0 else 0.0)))
     cost = np.zeros(nx)
+    hour_value = 0.0  # sum_t sum_k w_k (p_t / bp_k + e_t / be_k)
     for k in range(N):
         dist = yhat[k].sum(axis=0)
         bp = nonzero(sum(max(0.0, price[t] * dist[t]) for t in range(H)))
         be = nonzero(sum(max(0.0, carbon[t] * yhat[k, b, t]) for b in range(B) for t in range(H)))
         br = nonzero(sum(abs(dist[t] - (dist[t - 1] if t else prev)) for t in range(H)))
+        hour_value += sum(w[k] * (price[t] / bp + carbon[t] / be) for t in range(H))
         for t in range(H):
             cost[up(k, t)] = w[k] / bp
             cost[ur(k, t)] = lam * w[k] / br
@@ -102,6 +118,8 @@ def build_reference_lp(
                 row[d(b, t)] = -1.0
             A_ub.append(row)
             b_ub.append(peak_ref[t] - dist[t])
+    for b in range(B):
+        cost[s(b, H - 1)] -= terminal_value * eta[b] * hour_value / H
     bounds = (
         [(0, power[b]) for b in range(B) for _ in range(H)] * 2
         + [(0, cap[b]) for b in range(B) for _ in range(H)]
@@ -126,16 +144,17 @@ INSTANCE_KEYS = (
 """The FHC's inputs by name (``FhcProblem.solve``), in ``build_reference_lp``'s order."""
 
 
-def instance_lp(inst: dict, lam: float, curve: bool = True, peak_weight: float = 0.0) -> dict:
+def instance_lp(inst: dict, lam: float, curve: bool = True, **terms) -> dict:
     """``build_reference_lp`` of an FHC instance (a dict of INSTANCE_KEYS, and ``peak_ref``
-    if ``peak_weight`` > 0)."""
-    peak = (peak_weight, inst.get("peak_ref"))
-    return build_reference_lp(*(inst[k] for k in INSTANCE_KEYS), lam, curve, *peak)
+    if ``peak_weight`` > 0); ``terms``: peak_weight, terminal_value."""
+    return build_reference_lp(
+        *(inst[k] for k in INSTANCE_KEYS), lam, curve, peak_ref=inst.get("peak_ref"), **terms
+    )
 
 
-def reference_lp(inst: dict, lam: float, curve: bool = True, peak_weight: float = 0.0) -> float:
-    """The optimum of an FHC instance's plain LP by scipy's HiGHS."""
-    lp = instance_lp(inst, lam, curve, peak_weight)
+def reference_lp(inst: dict, lam: float, curve: bool = True, **terms) -> float:
+    """The optimum of an FHC instance's plain LP by scipy's HiGHS (``terms``: instance_lp's)."""
+    lp = instance_lp(inst, lam, curve, **terms)
     res = scipy.optimize.linprog(**lp, method="highs")
     assert res.status == 0, res.message
     return res.fun

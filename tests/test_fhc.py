@@ -89,6 +89,44 @@ def test_peak_term_matches_reference_lp(seed, solver):
     assert_feasible(sol, inst, True)
 
 
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("solver", ["ipopt", "piqp"])
+def test_terminal_value_matches_reference_lp(seed, solver):
+    rng = np.random.default_rng(200 + seed)
+    B, H, N = int(rng.integers(1, 5)), int(rng.integers(1, 13)), int(rng.integers(1, 5))
+    inst = random_instance(rng, B, H, N)
+    value = float(rng.choice([0.3, 0.8, 1.0]))
+    sol = FhcProblem(B, H, N, 0.5, solver=solver, terminal_value=value).solve(**inst)
+    assert sol.status == "optimal"
+    expected = reference_lp(inst, 0.5, terminal_value=value)
+    assert sol.objective == pytest.approx(expected, rel=1e-6, abs=1e-9)
+    assert_feasible(sol, inst, True)
+
+
+def test_a_terminal_value_trades_around_an_average_hour():
+    """Full batteries, dear and cheap hours alternating: without a value the plan spends all the
+    energy by the end; with it, energy is worth an average hour's saving, so the plan charges in
+    the cheap hours and discharges in the dear ones, at the power limit, and ends nearly full."""
+    B, H, power, eta = 2, 6, 1.0, 0.9
+    inst = dict(
+        soc0=np.full(B, 5.0),
+        capacity=np.full(B, 5.0),
+        nominal_power=np.full(B, power),
+        efficiency=np.full(B, eta),
+        forecast=np.full((1, B, H), 3.0),
+        weights=np.ones(1),
+        price=np.array([0.5, 0.1, 0.5, 0.1, 0.5, 0.1]),
+        carbon=np.full(H, 0.0),
+        prev_district_net=6.0,
+    )
+    cut = FhcProblem(B, H, 1, 0.0, solver="piqp", power_curve=False).solve(**inst)
+    kept = FhcProblem(B, H, 1, 0.0, solver="piqp", power_curve=False, terminal_value=1.0)
+    kept = kept.solve(**inst)
+    np.testing.assert_allclose(cut.soc_kwh[:, -1], 0.0, atol=1e-5)
+    np.testing.assert_allclose(kept.energy_kwh, np.tile([-power, power], (B, 3)), atol=1e-5)
+    np.testing.assert_allclose(kept.soc_kwh[:, -1], 5.0 - 3 * power / eta + 3 * power * eta)
+
+
 def test_a_heavy_peak_term_shaves_the_peak():
     """A large weight lowers the district's planned peak against the plan without the term."""
     rng = np.random.default_rng(7)

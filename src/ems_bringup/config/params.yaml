@@ -52,6 +52,8 @@
     model_efficiency: 0.9110434
     # scenarios each solve plans with, selected from the forecast's (fast forward selection, weights moved to the nearest kept); 0: all (>= 0)
     plan_scenarios: 0
+    # value of the energy left at the horizon's end, as a fraction of an average hour's (0: a hard cut, stored energy worth nothing) (>= 0; <= 1)
+    terminal_value: 0.0
     # weight of the FHC's peak term (a new load-factor-window peak, relative); 0: off (>= 0)
     peak_weight: 0.0
     # plant-aware FHC: re-solves with the plan's power-dependent efficiency; 0: off (>= 0)

@@ -146,6 +146,14 @@ class PlanSettings:
         "",
         0,
     )
+    terminal_value: float = setting(
+        0.0,
+        "value of the energy left at the horizon's end, as a fraction of an average hour's "
+        "(0: a hard cut, stored energy worth nothing)",
+        "",
+        0.0,
+        1.0,
+    )
     peak_weight: float = setting(
         0.0,
         "weight of the FHC's peak term (a new load-factor-window peak, relative); 0: off",

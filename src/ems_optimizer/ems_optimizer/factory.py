@@ -30,6 +30,7 @@ def make_planner(params: dict, n_buildings: int) -> Planner:
         switching_weight=SWITCHING_WEIGHT if cfg["switching_costs"] else 0.0,
         solver=cfg["solver"],
         peak_weight=cfg["peak_weight"],
+        terminal_value=cfg["terminal_value"],
     )
     step_hours = step_minutes(params) / 60.0
     peaks = None

@@ -13,6 +13,10 @@ The scenario mean of the objective is a sum of convex piecewise-linear functions
 The peak term stands for the load-factor KPI, which no hourly term sees: M_t is the highest
 district net consumption measured so far in hour t's load-factor window (peak.py), so only a new
 peak costs, by how much it rises relative to M.
+With a terminal value f > 0 the energy left in building b's battery at the horizon's end earns
+  v_b = f * eta_b * mean_t sum_s w[s] (p_t / base_p[s] + e_t / base_e[s])
+per kWh: the marginal value, in the objective's units, of a kWh discharged at an average hour of
+the horizon while importing, instead of a hard cut where stored energy is worth nothing.
 Each such function with N breakpoints is exactly the maximum of its N + 1 affine pieces
 (`pwl_pieces`), so one epigraph variable with N + 1 rows per function replaces the one epigraph
 variable per scenario of the plain LP: the solver's KKT systems keep the size of one schedule
@@ -109,6 +113,7 @@ class FhcProblem:
         epsilon: float = 1e-7,
         power_curve: bool = True,
         peak_weight: float = 0.0,
+        terminal_value: float = 0.0,
     ):
         if solver not in SOLVERS:
             raise ValueError(f"solver: expected one of {SOLVERS}, got {solver!r}")
@@ -120,6 +125,8 @@ class FhcProblem:
             )
         if not (np.isfinite(peak_weight) and peak_weight >= 0):
             raise ValueError(f"peak_weight: expected a finite value >= 0, got {peak_weight}")
+        if not (np.isfinite(terminal_value) and 0 <= terminal_value <= 1):
+            raise ValueError(f"terminal_value: expected a value in [0, 1], got {terminal_value}")
         if not (np.isfinite(epsilon) and epsilon > 0):
             raise ValueError(f"epsilon: expected a finite value > 0, got {epsilon}")
         B, H, N = n_buildings, horizon, n_scenarios
@@ -127,6 +134,7 @@ class FhcProblem:
         self.switching_weight = float(switching_weight)
         self.solver, self.epsilon, self.power_curve = solver, float(epsilon), power_curve
         self.peak_weight = float(peak_weight)
+        self.terminal_value = float(terminal_value)
         ramp, peak = self.switching_weight > 0, self.peak_weight > 0
 
         # Parameter vector, in this order; `solve` fills it from the same names. Pieces j = 1..N
@@ -145,6 +153,8 @@ class FhcProblem:
             self._p_sizes.update(ramp_slope=H * (N + 1), ramp_icpt=H * (N + 1))
         if peak:  # rows X_t + (Y[s, t] - M_t) - u_k[s] <= 0, cost k_k[s] u_k[s]
             self._p_sizes.update(peak_icpt=N * H, peak_cost=N)
+        if self.terminal_value:  # the value per kWh left in each battery at the end
+            self._p_sizes.update(terminal=B)
         p = ca.SX.sym("p", sum(self._p_sizes.values()))
         par, i = {}, 0
         for name, size in self._p_sizes.items():
@@ -193,6 +203,8 @@ class FhcProblem:
             rise = ca.repmat(X.T, N, 1) + mat(par["peak_icpt"], N, H) - ca.repmat(u_k, 1, H)
             g_le += [ca.vec(rise.T)]
             f += ca.dot(par["peak_cost"], u_k)
+        if self.terminal_value:
+            f -= ca.dot(par["terminal"], soc[:, H - 1])
         g = ca.vertcat(*g_eq, *g_le)
         n_eq = B * H + H
         self._lbg = np.concatenate([np.zeros(n_eq), np.full(g.numel() - n_eq, -np.inf)])
@@ -222,6 +234,7 @@ class FhcProblem:
             self.epsilon,
             self.power_curve,
             self.peak_weight,
+            self.terminal_value,
         )
 
     def solve(
@@ -301,6 +314,10 @@ class FhcProblem:
             out = district.max() + power.sum() + 1.0
             values["peak_icpt"] = district - np.where(np.isfinite(ref), ref, out)
             values["peak_cost"] = self.peak_weight * weights / base_k
+        if "terminal" in self._p_sizes:
+            values["terminal"] = terminal_values(
+                self.terminal_value, eta, weights, price, carbon, base_p, base_e
+            )
         p = np.concatenate([np.asarray(values[k], float).ravel() for k in self._p_sizes])
         ubx = np.full(self._nx, np.inf)
         ubx[: 2 * B * H] = np.tile(np.repeat(power, H), 2)
@@ -328,6 +345,11 @@ class FhcProblem:
         if self.peak_weight:
             rise = (forecast.sum(axis=1) + energy.sum(axis=0) - ref).max(axis=1, initial=0.0)
             objective += self.peak_weight * float(weights @ rise) / peak_base(ref)
+        if self.terminal_value:
+            value = terminal_values(
+                self.terminal_value, eta, weights, price, carbon, base_p, base_e
+            )
+            objective -= float(value @ soc[:, -1])
         return FhcSolution(energy, soc, objective, status, solve_time, self.solver)
 
 
@@ -357,6 +379,12 @@ def lp_terms(net: np.ndarray, price: np.ndarray, carbon: np.ndarray, prev_distri
     emissions = np.maximum(0.0, carbon * net).sum(axis=(1, 2))
     steps = np.diff(district, axis=1, prepend=prev_district_net)
     return cost, emissions, np.abs(steps).sum(axis=1)
+
+
+def terminal_values(fraction, eta, weights, price, carbon, base_p, base_e) -> np.ndarray:
+    """v_b of the module docstring: the value per kWh left in battery b at the end."""
+    per_hour = price * (weights / base_p).sum() + carbon * (weights / base_e).sum()
+    return fraction * eta[:, -1] * per_hour.mean()
 
 
 def peak_base(peak_ref: np.ndarray) -> float:

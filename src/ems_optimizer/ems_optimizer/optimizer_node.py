@@ -62,6 +62,7 @@ class OptimizerNode(Node):
                 "forecast",
                 "model_efficiency",
                 "peak_weight",
+                "terminal_value",
                 "plan_scenarios",
                 "plant_iterations",
                 "solve_budget_s",
