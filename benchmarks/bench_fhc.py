@@ -3,6 +3,7 @@
     source scripts/env.sh
     python benchmarks/bench_fhc.py --run runs/main --instances 30
     python benchmarks/bench_fhc.py --run runs/stochastic --instances 20   # 7 x 75 x 24
+    python benchmarks/bench_fhc.py --run runs/stochastic --plan-scenarios 10,25 --solvers piqp
 
 Instances are the optimiser's real inputs, read back from the run's bag (observation + the forecast
 of the same hour, all its scenarios). Each is solved by FhcProblem with each CasADi solver (built
@@ -10,7 +11,10 @@ once, re-solved) and, as the reference, as the independently written plain LP of
 tests/reference_lp.py (one epigraph variable per scenario and term) by scipy's HiGHS, with its
 default choice of method and with its interior point method (timing only linprog). Prints median
 ms per solve, the ratio to the faster HiGHS method, the largest objective gap, and the run's own
-closed-loop wall time and solver share from its kpis.json.
+closed-loop wall time and solver share from its kpis.json. With --plan-scenarios K,..., each
+instance is also planned with K of its scenarios (ems_optimizer.reduction, selection time
+included) and the plan scored under all of them: the gap is how much worse than the optimum it
+does on the full scenario set (a plan of fewer scenarios is an approximation, not the same LP).
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ import argparse
 import json
 import pathlib
 import sys
+import time
 
 import numpy as np
 from rosbags.rosbag2 import Reader
@@ -26,7 +31,8 @@ from rosbags.rosbag2 import Reader
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "tests"))
 from ems_core.settings import SPECS  # noqa: E402
 from ems_optimizer.factory import SWITCHING_WEIGHT  # noqa: E402
-from ems_optimizer.fhc import FhcProblem  # noqa: E402
+from ems_optimizer.fhc import FhcProblem, schedule_objective  # noqa: E402
+from ems_optimizer.reduction import forward_selection  # noqa: E402
 from ems_sim.bag import ems_typestore  # noqa: E402
 from reference_lp import timed_reference  # noqa: E402
 
@@ -73,6 +79,7 @@ def main() -> None:
     parser.add_argument("--run", default="runs/main", help="a run folder with bag/")
     parser.add_argument("--instances", type=int, default=30)
     parser.add_argument("--solvers", default="ipopt,piqp")
+    parser.add_argument("--plan-scenarios", default="", help="K,...: also plan with K scenarios")
     args = parser.parse_args()
     insts = instances_from_bag(pathlib.Path(args.run) / "bag", args.instances)
     n, b, h = insts[0]["forecast"].shape
@@ -103,6 +110,24 @@ def main() -> None:
         print(
             f"{solver:12} {np.median(ms):10.2f} {np.percentile(ms, 90):9.2f} "
             f"{speedup:8.2f}x {max(gaps):12.2e}"
+        )
+    for k in [int(v) for v in args.plan_scenarios.split(",") if v]:
+        problem = FhcProblem(b, h, min(k, n), SWITCHING_WEIGHT, solver="piqp")
+        ms, gaps = [], []
+        for inst, ref in zip(insts, highs_obj):
+            t0 = time.perf_counter()
+            kept, weights = forward_selection(inst["forecast"], inst["weights"], k)
+            sol = problem.solve(**{**inst, "forecast": inst["forecast"][kept], "weights": weights})
+            ms.append(1e3 * (time.perf_counter() - t0))
+            args_full = [inst[key] for key in ("forecast", "weights", "price", "carbon")]
+            full = schedule_objective(
+                sol.energy_kwh, *args_full, inst["prev_district_net"], SWITCHING_WEIGHT
+            )
+            gaps.append((full - ref) / max(abs(ref), 1e-12))
+        print(
+            f"{'piqp K=' + str(k):12} {np.median(ms):10.2f} {np.percentile(ms, 90):9.2f} "
+            f"{np.median(highs_ms) / np.median(ms):8.2f}x {max(gaps):12.2e}  "
+            f"(median gap {np.median(gaps):.2e}, on all {n} scenarios)"
         )
     kpis = pathlib.Path(args.run) / "kpis.json"
     if kpis.exists():

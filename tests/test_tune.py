@@ -175,7 +175,7 @@ def test_a_run_s_corrections_are_its_keys_and_checked():
         0.0, 1, run_default.forget, run_default.ridge
     )
     for bad in ({"residual_rate": 1.5}, {"recent_forget": 0.0}, {"recent_lags": -1}):
-        with pytest.raises(ValueError, match="corrections"):
+        with pytest.raises(ValueError, match=next(iter(bad))):
             corrections_of(bad)
     assert set(settings.CORRECTION_KEYS) <= set(settings.SPECS)
     # the run's defaults were chosen on phase 2; a model file still records its own

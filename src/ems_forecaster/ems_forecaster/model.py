@@ -61,15 +61,11 @@ class Corrections:
     ridge: float = AR_RIDGE_KWH2  # its ridge, kWh^2
 
     def __post_init__(self):
-        checks = (
-            ("rate", 0.0 <= self.rate <= 1.0, "in [0, 1]"),
-            ("lags", self.lags >= 0, ">= 0"),
-            ("forget", 0.0 < self.forget <= 1.0, "in (0, 1]"),
-            ("ridge", self.ridge > 0.0 or self.lags == 0, "> 0"),
-        )
-        for name, ok, rule in checks:
-            if not ok:
-                raise ValueError(f"corrections: {name} must be {rule}, got {getattr(self, name)}")
+        # the rules are the run keys' (ems_core.settings): ValueError names the key
+        from ems_core.settings import CORRECTION_KEYS, SPECS
+
+        for key, value in zip(CORRECTION_KEYS, dataclasses.astuple(self)):
+            SPECS[key].check(value)
 
 
 def load_level(load: np.ndarray, origins, *, steps_per_hour: int = 1) -> np.ndarray:

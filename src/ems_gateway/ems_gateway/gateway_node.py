@@ -37,8 +37,9 @@ from ems_core import contract, settings
 from ems_core.contract import FORECAST, GATEWAY_EVENT, METRICS, OBSERVATION, PLAN
 from ems_core.node import spin
 from ems_core.plans import PlanBook, validate_plan
-from ems_msgs.msg import BatteryPlan, CommunityObservation, GatewayEvent, MetricsReport
+from ems_msgs.msg import BatteryPlan, CommunityObservation, GatewayEvent
 from ems_sim.bag import BagRecorder, offered_qos_of
+from ems_sim.lockstep import MetricsDrain
 from ems_site import format as site_format
 from ems_site.providers import for_site
 from ems_site.source import community_data
@@ -148,8 +149,7 @@ class GatewayNode(LifecycleNode):
         self.plan_lock = threading.Lock()
         self.loop: threading.Thread | None = None
         self.stop_loop = threading.Event()
-        self.metrics_seen = threading.Condition()  # a metrics report arrived (drain_metrics)
-        self.last_metrics_step = -1
+        self.metrics = MetricsDrain()  # the last metrics report heard (drain_metrics)
         self.finished = threading.Event()  # the process should end: run_hours, shutdown, a crash
         self.failed = False
         self.hours_closed = 0
@@ -423,9 +423,7 @@ class GatewayNode(LifecycleNode):
     def on_metrics(self, raw: bytes) -> None:
         """Record a metrics report and note its step (the drain before the bag closes)."""
         self.record(METRICS.name, raw)
-        with self.metrics_seen:
-            self.last_metrics_step = deserialize_message(raw, MetricsReport).step
-            self.metrics_seen.notify_all()
+        self.metrics.heard(raw)
 
     def drain_metrics(self, step: int) -> None:
         """Wait (``metrics_drain_s`` at most) for the metrics report on observation ``step``, so
@@ -434,9 +432,7 @@ class GatewayNode(LifecycleNode):
         drain = float(self.params["metrics_drain_s"])
         if not self.recorder or drain <= 0 or not self.count_publishers(METRICS.name):
             return
-        with self.metrics_seen:
-            done = self.metrics_seen.wait_for(lambda: self.last_metrics_step >= step, drain)
-        if not done:
+        if not self.metrics.wait(step, drain):
             self.get_logger().warning(
                 f"no metrics report on hour {step} within {drain:g} s: the bag closes without it"
             )

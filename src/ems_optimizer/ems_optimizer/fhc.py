@@ -337,10 +337,8 @@ class FhcProblem:
             status = (
                 SolveStatus.OPTIMAL.value if np.all(np.isfinite(xs)) else "non-finite solution"
             )
-        terms = lp_terms(forecast + energy, price, carbon, prev)
-        objective = float(
-            weights
-            @ (terms[0] / base_p + terms[1] / base_e + self.switching_weight * terms[2] / base_r)
+        objective = schedule_objective(
+            energy, forecast, weights, price, carbon, prev, self.switching_weight
         )
         if self.peak_weight:
             rise = (forecast.sum(axis=1) + energy.sum(axis=0) - ref).max(axis=1, initial=0.0)
@@ -351,6 +349,20 @@ class FhcProblem:
             )
             objective -= float(value @ soc[:, -1])
         return FhcSolution(energy, soc, objective, status, solve_time, self.solver)
+
+
+def schedule_objective(energy, forecast, weights, price, carbon, prev, switching_weight) -> float:
+    """The LP objective (cost, carbon and ramping terms) of battery energy [B, H] under the
+    scenarios forecast [N, B, H] with weights [N]: also how a plan made with fewer scenarios
+    fares under all of them.
+    """
+    base_p, base_e, base_r = (
+        np.where(np.abs(v) < 1e-12, 1.0, v) for v in lp_terms(forecast, price, carbon, prev)
+    )
+    terms = lp_terms(forecast + energy, price, carbon, prev)
+    return float(
+        weights @ (terms[0] / base_p + terms[1] / base_e + switching_weight * terms[2] / base_r)
+    )
 
 
 def pwl_pieces(weights: np.ndarray, offsets: np.ndarray, first: bool = False):

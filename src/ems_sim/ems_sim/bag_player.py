@@ -17,10 +17,10 @@ from rclpy.serialization import deserialize_message
 
 from ems_core.contract import CLOCK, FORECAST, METRICS, PLAN, SIM_TOPICS, publisher, subscription
 from ems_core.node import run_clock_owner
-from ems_msgs.msg import BatteryPlan, CommunityObservation, MetricsReport, ScenarioForecast
+from ems_msgs.msg import BatteryPlan, CommunityObservation, ScenarioForecast
 
 from .bag import BagRecorder, bag_custom_data, read_bag
-from .lockstep import LockStep, pace
+from .lockstep import LockStep, MetricsDrain, pace
 
 HOUR_NS = 3_600_000_000_000
 WAIT_FOR = ("forecast", "plan", "none")
@@ -76,7 +76,7 @@ class BagPlayerNode(Node, LockStep):
         )
         self.covered_until = -1  # next_origin_step of the newest forecast heard
         self.plans_heard: set[int] = set()
-        self.last_metrics_step = -1
+        self.metrics = MetricsDrain(self.cv)
         self.now_ns = 0
         listen = {
             FORECAST.name: self.on_forecast,
@@ -123,9 +123,7 @@ class BagPlayerNode(Node, LockStep):
     def on_metrics(self, raw: bytes) -> None:
         """Record a live metrics report and note its hour."""
         self.record("/ems/metrics", raw)
-        with self.cv:
-            self.last_metrics_step = int(deserialize_message(raw, MetricsReport).step)
-            self.cv.notify_all()
+        self.metrics.heard(raw)
 
     def run(self) -> None:
         """Publish the bag hour by hour, then wait for the metrics of the last hour."""
@@ -162,8 +160,8 @@ class BagPlayerNode(Node, LockStep):
                     )
             pace(t0, rate)
         if last_step is not None and self.recorder:
-            self.wait_for(
-                lambda: self.last_metrics_step >= last_step, float(self.params["metrics_drain_s"])
+            self.metrics.wait(
+                last_step, float(self.params["metrics_drain_s"]), lambda: self.stop_requested
             )
 
     def finish(self) -> None:

@@ -30,13 +30,13 @@ from ems_core.contract import (
 from ems_core.node import run_clock_owner
 from ems_core.schedule import ReplanSchedule
 from ems_core.status import REJECTED_PLAN, Applied
-from ems_msgs.msg import BatteryPlan, CommunityObservation, MetricsReport
+from ems_msgs.msg import BatteryPlan, CommunityObservation
 from ems_site.source import of_params
 
 from .bag import BagRecorder, offered_qos_of
 from .bag_data import battery_custom_data, last_observation, recorded_run
 from .community import Community
-from .lockstep import LockStep, pace
+from .lockstep import LockStep, MetricsDrain, pace
 from .loop import ControlLoop
 
 HOUR_NS = 3_600_000_000_000
@@ -125,8 +125,8 @@ class CommunityNode(Node, LockStep):
             self.community, schedule, float(self.params["plan_timeout_s"]), self.resumed
         )
         self.plan_replies: dict[int, str] = {}
-        self.last_metrics_step = -1
         self.init_lockstep()
+        self.metrics = MetricsDrain(self.cv)
 
         self.clock_pub = publisher(self, CLOCK.name)
         self.obs_pub = self.counted_publisher(OBSERVATION.name)
@@ -190,9 +190,7 @@ class CommunityNode(Node, LockStep):
     def on_metrics(self, raw: bytes) -> None:
         """Record a metrics report and note its hour."""
         self.record("/ems/metrics", raw)
-        with self.cv:
-            self.last_metrics_step = deserialize_message(raw, MetricsReport).step
-            self.cv.notify_all()
+        self.metrics.heard(raw)
 
     # -- the lock-step loop (main thread) ------------------------------------------------------
     def publish_hour(self, step: int) -> None:
@@ -244,9 +242,10 @@ class CommunityNode(Node, LockStep):
             pace(started, rate)
         if com.finished:
             self.publish_hour(com.end)
-            self.wait_for(
-                lambda: self.last_metrics_step >= com.end,
+            self.metrics.wait(
+                com.end,
                 float(self.params["metrics_drain_s"]) if self.recorder else 0.0,
+                lambda: self.stop_requested,
             )
 
     def finish(self) -> None:

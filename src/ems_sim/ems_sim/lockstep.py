@@ -1,6 +1,7 @@
 """What the clock owners (the community node, the bag player) share: a condition to wait on for
 the graph's answers, subscriber counts from matched events, and a stop request from SIGTERM/SIGINT
-(``ems_core.node.run_clock_owner`` runs them).
+(``ems_core.node.run_clock_owner`` runs them); and, with the gateway, the wait for the last
+metrics report before a bag closes (``MetricsDrain``).
 """
 
 from __future__ import annotations
@@ -44,14 +45,45 @@ class LockStep:
 
     def wait_for(self, predicate, timeout_s: float) -> bool:
         """Wait (wall time) until predicate() holds, a stop is requested or the timeout passes."""
-        deadline = time.monotonic() + timeout_s
+        return wait_on(self.cv, predicate, timeout_s, lambda: self.stop_requested)
+
+
+def wait_on(cv: threading.Condition, predicate, timeout_s: float, stopped=lambda: False) -> bool:
+    """Wait on ``cv`` (wall time) until predicate() holds, stopped() does or the timeout passes;
+    whether predicate() holds.
+    """
+    deadline = time.monotonic() + timeout_s
+    with cv:
+        while not predicate() and not stopped():
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return False
+            cv.wait(min(left, 0.5))
+        return predicate()
+
+
+class MetricsDrain:
+    """The step of the last metrics report heard, so that a bag closes with the report on its
+    last observation (the metrics node answers after the observation is recorded).
+    """
+
+    def __init__(self, cv: threading.Condition | None = None):
+        self.cv = cv or threading.Condition()
+        self.step = -1
+
+    def heard(self, raw: bytes) -> None:
+        """Note a serialised MetricsReport's step."""
+        from rclpy.serialization import deserialize_message
+
+        from ems_msgs.msg import MetricsReport
+
         with self.cv:
-            while not predicate() and not self.stop_requested:
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return False
-                self.cv.wait(min(left, 0.5))
-            return predicate()
+            self.step = int(deserialize_message(raw, MetricsReport).step)
+            self.cv.notify_all()
+
+    def wait(self, step: int, timeout_s: float, stopped=lambda: False) -> bool:
+        """Wait until the report on observation ``step`` (or a later one) was heard."""
+        return wait_on(self.cv, lambda: self.step >= step, timeout_s, stopped)
 
 
 def pace(hour_started: float, rate: float) -> None:
