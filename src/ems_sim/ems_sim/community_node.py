@@ -154,11 +154,9 @@ class CommunityNode(Node, LockStep):
         )
         subscription(self, PLAN.name, self.on_plan, raw=True, latest=True)  # acts on the newest
         if self.recorder:  # records every one
-            subscription(self, PLAN.name, lambda raw: self.record(PLAN.name, raw), raw=True)
-            subscription(
-                self, FORECAST.name, lambda raw: self.record(FORECAST.name, raw), raw=True
-            )
-            subscription(self, METRICS.name, self.on_metrics, raw=True)
+            self.counted_subscription(PLAN.name, lambda raw: self.record(PLAN.name, raw))
+            self.counted_subscription(FORECAST.name, lambda raw: self.record(FORECAST.name, raw))
+            self.counted_subscription(METRICS.name, self.on_metrics)
         self.now_ns = self.community.start * HOUR_NS
 
     # -- callbacks (executor thread) ---------------------------------------------------------
@@ -214,6 +212,13 @@ class CommunityNode(Node, LockStep):
         )
         if got < want:
             self.get_logger().warning(f"starting with {got} of {want} observation subscribers")
+        if self.recorder:  # the bag hears every publisher from the first hour on
+            recorded = (PLAN.name, FORECAST.name, METRICS.name)
+            # bounded: a publisher whose QoS cannot match would otherwise hold the start
+            wait = min(float(self.params["discovery_timeout_s"]), 5.0)
+            short = self.wait_for_publishers(recorded, wait)
+            if short:
+                self.get_logger().warning(f"recording before all publishers matched: {short}")
 
     def run(self) -> None:
         """The lock-step loop: each hour publish, wait for the plan if due, apply."""

@@ -32,6 +32,32 @@ class LockStep:
 
         return publisher(self, name, event_callbacks=PublisherEventCallbacks(matched=on_matched))
 
+    def counted_subscription(self, name: str, callback):
+        """A raw subscription to topic ``name`` whose matched publishers are counted."""
+        from rclpy.event_handler import SubscriptionEventCallbacks
+
+        from ems_core.contract import subscription
+
+        def on_matched(status) -> None:
+            with self.cv:
+                self.matched["<" + name] = status.current_count
+                self.cv.notify_all()
+
+        callbacks = SubscriptionEventCallbacks(matched=on_matched)
+        return subscription(self, name, callback, raw=True, event_callbacks=callbacks)
+
+    def wait_for_publishers(self, names, timeout_s: float) -> list[str]:
+        """Wait until each counted subscription in ``names`` matched every publisher the graph
+        knows of on its topic (or the timeout): a recorder that starts before then loses the
+        first messages. The topics still short.
+        """
+
+        def short():
+            return [n for n in names if self.matched.get("<" + n, 0) < self.count_publishers(n)]
+
+        self.wait_for(lambda: not short(), timeout_s)
+        return short()
+
     def wait_for_subscribers(self, name: str, want: int, timeout_s: float) -> int:
         """Wait until ``want`` subscribers of ``name`` matched (or the timeout); the count."""
         self.wait_for(lambda: self.matched.get(name, 0) >= want, timeout_s)
