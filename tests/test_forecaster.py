@@ -303,6 +303,61 @@ def test_a_model_cut_to_fewer_leads_is_the_model_trained_for_them(model, test_da
             store.truncated(model, bad)
 
 
+def test_leads_fitted_apart_and_joined_are_the_model_fitted_whole(model):
+    """fit_leads (what the residual library's workers run) gives fit's boosters, bit for bit."""
+    data = load_phase("1", ["1", "2"])
+    rows = (
+        data.non_shiftable_load_kwh[:TRAIN_ROWS],
+        data.solar_generation_kwh[:TRAIN_ROWS],
+        data.exogenous[:TRAIN_ROWS],
+        EXOGENOUS_COLUMNS,
+    )
+    fresh = NetLoadForecaster.from_settings(model.settings())
+    parts = [fresh.fit_leads(*rows, [lead])[0] for lead in (3, 1, 2)]  # in any order
+    assert fresh.boosters == []  # nothing kept
+    joined = NetLoadForecaster.from_parts(
+        model.settings(),
+        EXOGENOUS_COLUMNS,
+        [parts[1][0], parts[2][0], parts[0][0]],
+        [parts[1][1], parts[2][1], parts[0][1]],
+    )
+    for a, b in zip(joined.boosters, model.boosters):
+        assert a.model_to_string() == b.model_to_string()
+    origins = np.arange(WINDOW, TEST_ROWS, 11)
+    args = (data.non_shiftable_load_kwh, data.solar_generation_kwh, data.exogenous, origins)
+    np.testing.assert_array_equal(joined.predict_origins(*args), model.predict_origins(*args))
+
+
+def test_recent_residual_term_equals_its_lead_by_lead_definition():
+    """The vectorised update of the recent-residual regression: the per-lead loop, bit for bit."""
+    from ems_forecaster.model import RecentResidualTerm
+
+    rng = np.random.default_rng(5)
+    b, leads, lags, forget, ridge = 3, 5, 2, 0.99, 2.0
+    term = RecentResidualTerm(b, leads, lags, forget, ridge)
+    sxx, sxe = np.zeros((b, leads, lags, lags)), np.zeros((b, leads, lags))
+    recent, phi, past = np.zeros((b, lags)), np.zeros((b, leads, lags)), {}
+    for origin in [*range(10, 30), *range(40, 50)]:  # a gap: pairs missing for a while
+        base, net_prev = rng.normal(size=(b, leads)), rng.normal(size=b)
+        got = term.step(origin, base, net_prev)
+        if origin - 1 in past:
+            recent = np.column_stack([net_prev - past[origin - 1][0][:, 0], recent[:, :-1]])
+        updated = False
+        for h in range(1, leads + 1):
+            if origin - h not in past:
+                continue
+            x, e = past[origin - h][1], net_prev - past[origin - h][0][:, h - 1]
+            sxx[:, h - 1] = forget * sxx[:, h - 1] + x[:, :, None] * x[:, None, :]
+            sxe[:, h - 1] = forget * sxe[:, h - 1] + x * e[:, None]
+            updated = True
+        past.pop(origin - leads, None)
+        if updated:
+            phi = np.linalg.solve(sxx + ridge * np.eye(lags), sxe[..., None])[..., 0]
+        past[origin] = (base.copy(), recent.copy())
+        np.testing.assert_array_equal(got, np.einsum("bk,blk->bl", recent, phi))
+    assert np.any(phi != 0)
+
+
 def test_train_and_evaluate_on_phases(tmp_path):
     path = tmp_path / "m.model.zip"
     model = train_from_phase("1", ["1"], n_leads=1, seed=0, path=path, progress=False, **SMALL)

@@ -197,14 +197,16 @@ def test_library_is_refitted_for_a_changed_model(tmp_path, monkeypatch):
     )
     model = NetLoadForecaster(4)
     first = load_or_fit_library(model, model_file, progress=False)
-    assert len(fits) == 1 and first.source == model_digest(model_file)
+    assert len(fits) == 1 and first.source.startswith(model_digest(model_file) + "/phase1_")
     load_or_fit_library(model, model_file, progress=False)
     assert len(fits) == 1  # cached
     model_file.write_bytes(b"model two")  # retrained
-    assert load_or_fit_library(model, model_file, progress=False).source == model_digest(
-        model_file
-    )
-    assert len(fits) == 2
+    second = load_or_fit_library(model, model_file, progress=False)
+    assert second.source.startswith(model_digest(model_file)) and len(fits) == 2
+    monkeypatch.setattr(scenarios, "FOLD_TREES", 50)  # other fold settings: another library
+    third = load_or_fit_library(model, model_file, progress=False)
+    assert len(fits) == 3 and third.source != second.source
+    assert third.source == scenarios.library_source(model, model_file)
 
 
 def test_service_issues_equiprobable_scenarios():
@@ -248,7 +250,7 @@ def test_factory_perfect_generator_and_residual_library_beside_the_model(tmp_pat
     model_file = tmp_path / "m.model.zip"
     store.save(model, model_file)
     beside = _synthetic_library(leads=4)
-    beside.source = model_digest(model_file)
+    beside.source = scenarios.library_source(model, model_file)
     beside.save(residual_library_path(model_file))  # found beside the model
     service = make_forecast_service(
         {
@@ -283,3 +285,13 @@ def test_factory_perfect_generator_and_residual_library_beside_the_model(tmp_pat
     feature = model._builder.build(padded.load, padded.solar, padded.exogenous, [WINDOW], [1])
     expected = np.maximum(feature[0, 0, :, model._builder.names.index(LEVEL_FEATURE)], 0.05)
     np.testing.assert_allclose(online.level(), expected, rtol=1e-12)
+
+
+def test_fold_models_have_at_most_fold_trees():
+    """A library's folds are the model's recipe with at most FOLD_TREES trees per lead."""
+    big = scenarios.fold_settings(NetLoadForecaster(2, n_estimators=600))
+    assert big["n_estimators"] == scenarios.FOLD_TREES == 100
+    assert {k: v for k, v in big.items() if k != "n_estimators"} == {
+        k: v for k, v in NetLoadForecaster(2).settings().items() if k != "n_estimators"
+    }
+    assert scenarios.fold_settings(NetLoadForecaster(2, **SMALL))["n_estimators"] == 10

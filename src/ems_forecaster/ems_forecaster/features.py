@@ -174,22 +174,31 @@ class FeatureBuilder:
         never read. Vectorised over origins and leads alike: training calls it with every origin
         and one lead, the online forecaster with one origin and every lead.
         """
+        return next(self.build_each_lead(load, solar, exogenous, origins, [leads]))
+
+    def build_each_lead(self, load, solar, exogenous, origins, leads):
+        """``build(..., [lead])`` for each lead of ``leads`` in turn (or each group of leads),
+        the columns that do not depend on the lead computed once: many origins at every lead
+        without holding [L, O, B, F] at once.
+        """
         load = np.asarray(load, dtype=float)
         solar = np.asarray(solar, dtype=float)
         exogenous = np.asarray(exogenous, dtype=float)
         origins = np.asarray(origins, dtype=np.int64)
-        leads = np.asarray(leads, dtype=np.int64)
+        groups = [np.atleast_1d(np.asarray(g, dtype=np.int64)) for g in leads]
         if origins.size and (origins.min() < self.window or origins.max() > load.shape[0]):
             raise ValueError(
                 f"origins: must lie in [{self.window}, {load.shape[0]}] (history rows)"
             )
-        if leads.size and leads.min() < 1:
+        if any(g.size and g.min() < 1 for g in groups):
             raise ValueError("leads: must be >= 1")
         net = load - solar
-        columns = self._origin_columns(net, load, solar, exogenous, origins)
-        columns.update(self._lead_columns(net, load, solar, exogenous, origins, leads, columns))
-        shape = (leads.size, origins.size, load.shape[1])
-        return np.stack([np.broadcast_to(columns[name], shape) for name in self.names], axis=-1)
+        base = self._origin_columns(net, load, solar, exogenous, origins)
+        for group in groups:
+            columns = dict(base)
+            columns.update(self._lead_columns(net, load, solar, exogenous, origins, group, base))
+            shape = (group.size, origins.size, load.shape[1])
+            yield np.stack([np.broadcast_to(columns[n], shape) for n in self.names], axis=-1)
 
     def _origin_columns(self, net, load, solar, exogenous, origins) -> dict[str, np.ndarray]:
         """Columns independent of the lead: [O, B] per building, [O, 1] shared by buildings."""
@@ -197,7 +206,8 @@ class FeatureBuilder:
         day = _past(net, o, -np.arange(1, N_LAGS * self.steps_per_hour + 1))  # [O, 24 h, B]
         lags = _hour_means(day, self.steps_per_hour)  # [O, 24, B]
         week = np.arange(-self.window, 0)
-        irradiance_week = self._irradiance(_past(exogenous, o, week))  # [O, 168 h]
+        # the series first, then its windows: two columns gathered, not every exogenous one
+        irradiance_week = _past(self._irradiance(exogenous), o, week)  # [O, 168 h]
         now = _past(exogenous, origins, -1)
         columns = {f"net_lag_{j}": lags[:, j - 1] for j in range(1, N_LAGS + 1)}
         columns.update(

@@ -198,17 +198,19 @@ class RecentResidualTerm:
         newest = self._past.get(origin - 1)
         if newest is not None:
             self.recent = np.column_stack([net_previous - newest[0][:, 0], self.recent[:, :-1]])
-        updated = False
-        for h in range(1, self.n_leads + 1):
-            pair = self._past.get(origin - h)
-            if pair is None:
-                continue
-            x, e = pair[1], net_previous - pair[0][:, h - 1]
-            self.sxx[:, h - 1] = self.forget * self.sxx[:, h - 1] + x[:, :, None] * x[:, None, :]
-            self.sxe[:, h - 1] = self.forget * self.sxe[:, h - 1] + x * e[:, None]
-            updated = True
+        # leads h whose pair (origin o - h, target o - 1) resolves now, all at once (element-wise,
+        # so the same bits as one lead at a time)
+        h = np.array([k for k in range(1, self.n_leads + 1) if origin - k in self._past], int)
+        if h.size:
+            pairs = [self._past[origin - k] for k in h]
+            x = np.stack([pair[1] for pair in pairs], axis=1)  # [B, h, lags]
+            base_h = np.stack([pair[0][:, k - 1] for pair, k in zip(pairs, h)], axis=1)
+            e = net_previous[:, None] - base_h  # [B, h]
+            i = h - 1
+            self.sxx[:, i] = self.forget * self.sxx[:, i] + x[..., :, None] * x[..., None, :]
+            self.sxe[:, i] = self.forget * self.sxe[:, i] + x * e[..., None]
         self._past.pop(origin - self.n_leads, None)
-        if updated:
+        if h.size:
             eye = self.ridge * np.eye(self.lags)
             self.phi = np.linalg.solve(self.sxx + eye, self.sxe[..., None])[..., 0]
         x = self.recent.copy()
@@ -298,6 +300,22 @@ class NetLoadForecaster:
         ``training`` describes those rows (:func:`ems_forecaster.training.describe`), by default
         their counts only: a cached model is current only for the data it was fitted on.
         """
+        load = np.asarray(load, dtype=float)
+        leads = range(1, self.n_leads + 1)
+        parts = self.fit_leads(load, solar, exogenous, exogenous_names, leads, progress)
+        counts = {"hours": load.shape[0], "n_buildings": load.shape[1]}
+        self.boosters = [booster for booster, _ in parts]
+        self.linear = [linear for _, linear in parts]
+        self.training = dict(training) if training else counts
+        return self
+
+    def fit_leads(
+        self, load, solar, exogenous, exogenous_names, leads, progress: bool = False
+    ) -> list[tuple[lgb.Booster, "LinearModel"]]:
+        """The fitted (booster, least squares) of each lead in ``leads``, without keeping them:
+        each lead's fit is independent of the others', so leads can be fitted apart (in other
+        processes) and joined with :meth:`from_parts`, bit for bit as :meth:`fit` does.
+        """
         load, solar, exogenous = (np.asarray(a, dtype=float) for a in (load, solar, exogenous))
         n_rows = load.shape[0]
         window = self.window
@@ -309,12 +327,8 @@ class NetLoadForecaster:
         builder = self._builder
         self._check_step_of(exogenous)
         net = load - solar
-        self.boosters, self.linear = [], []
-        counts = {"hours": n_rows, "n_buildings": load.shape[1]}
-        self.training = dict(training) if training else counts
-        for lead in tqdm(
-            range(1, self.n_leads + 1), desc="forecaster leads", disable=not progress
-        ):
+        parts = []
+        for lead in tqdm(leads, desc="forecaster leads", disable=not progress):
             origins = np.arange(window, n_rows - lead + 1)
             x = builder.build(load, solar, exogenous, origins, [lead])[0].reshape(
                 -1, len(builder.names)
@@ -323,9 +337,8 @@ class NetLoadForecaster:
             y = net[origins + lead - 1].reshape(-1) / level
             data = lgb.Dataset(x, y, feature_name=list(builder.names), free_raw_data=True)
             booster = lgb.train(self.params, data, num_boost_round=self.n_estimators)
-            self.boosters.append(lgb.Booster(model_str=booster.model_to_string()))
-            self.linear.append(LinearModel.fit(x, y))
-        return self
+            parts.append((lgb.Booster(model_str=booster.model_to_string()), LinearModel.fit(x, y)))
+        return parts
 
     def settings(self) -> dict:
         """Everything that decides what a fit learns (not the learned trees): equal settings and
@@ -531,12 +544,9 @@ class NetLoadForecaster:
 
     def _blend_origins(self, load, solar, exogenous, origins, n_leads: int) -> np.ndarray:
         # One lead at a time keeps the feature array small ([O, B, F] rather than [L, O, B, F]).
-        out = [
-            self.predict_features(
-                self._builder.build(load, solar, exogenous, origins, [lead]), [lead]
-            )[0]
-            for lead in range(1, n_leads + 1)
-        ]
+        leads = range(1, n_leads + 1)
+        features = self._builder.build_each_lead(load, solar, exogenous, origins, leads)
+        out = [self.predict_features(x, [lead])[0] for lead, x in zip(leads, features)]
         return np.stack(out, axis=-1)
 
     def _require_fitted(self) -> None:

@@ -20,11 +20,8 @@ in-process, any v_F).
 
 from __future__ import annotations
 
-import concurrent.futures
 import hashlib
 import json
-import multiprocessing
-import os
 import pathlib
 import tempfile
 import zipfile
@@ -166,36 +163,53 @@ def make_generator(
     raise ValueError(f"generator: unknown {name!r}; choose one of {', '.join(GENERATORS)}")
 
 
+FOLD_TREES = 100
+"""Trees per lead of a fold model, at most (the model's own count if lower)."""
+
+
+def fold_settings(model) -> dict:
+    """The settings the fold models of ``model``'s library are trained with: the model's, with at
+    most :data:`FOLD_TREES` trees per lead. A fold model only measures how large and how shaped
+    the errors on a building it never saw are; fewer trees measure them as well (docs/results.md,
+    "The residual library in four minutes") in a fraction of the training time.
+    """
+    settings = dict(model.settings())
+    settings["n_estimators"] = min(int(settings["n_estimators"]), FOLD_TREES)
+    return settings
+
+
 def fit_residual_library(
     model, phase: str = "1", progress: bool = True, folds=None, workers: int | None = None
 ) -> ResidualLibrary:
     """Cross-fit the in-sample error trajectories of ``model``'s recipe, one building out at a
     time.
 
-    For each in-sample building k a model with ``model``'s settings is trained on the others and
-    run (online corrections included, exactly as the online forecaster) on k alone, so each
+    For each in-sample building k a fold model (:func:`fold_settings`) is trained on the others
+    and run (online corrections included, exactly as the online forecaster) on k alone, so each
     trajectory is an out-of-building error, as the forecaster makes on new buildings. ``folds``: a
     folder where those fold models are kept and looked up; one with more leads is cut to
     ``model``'s (the same model, see :func:`ems_forecaster.store.truncated`), so the libraries of
     every lead count of a sweep share one cross-fitting.
 
-    The missing fold models are trained in ``workers`` processes at once (default: one per core;
-    in a daemonic process, such as a Dask worker, one after the other). Each training is
-    single-threaded with a fixed seed, so the folds are the same bits either way.
+    The work runs in ``workers`` processes at once (default: one per core; in a daemonic
+    process, such as a Dask worker, one task after the other): one task per lead of each missing
+    fold, so that every core stays busy to the end, and one per fold for its errors, run as soon
+    as that fold is whole.
+    Each training is single-threaded with a fixed seed, so the folds are the same bits either way.
     """
-    from ems_sim.dataset import load_phase
+    from ems_sim.dataset import EXOGENOUS_COLUMNS, load_phase
 
-    from . import store
+    from . import parallel, store
+    from .model import NetLoadForecaster
     from .training import describe
 
     data = load_phase(phase)
     load, solar, exog = data.non_shiftable_load_kwh, data.solar_generation_kwh, data.exogenous
-    net = load - solar
-    n_rows, n_buildings = net.shape
+    n_rows, n_buildings = load.shape
     leads = model.n_leads
+    settings = fold_settings(model)
+    recipe = store.recipe(NetLoadForecaster.from_settings(settings))
     origins = np.arange(WINDOW, n_rows - leads + 1)
-    out = np.empty((origins.size, n_buildings, leads))
-    level = load_level(load, origins)  # [O, B]
     with tempfile.TemporaryDirectory(prefix="ems-folds-") as scratch:
         where = pathlib.Path(folds) if folds else pathlib.Path(scratch)
         jobs = []  # (building, others, training, stored path) of every fold
@@ -204,69 +218,73 @@ def fit_residual_library(
             training = describe(data.select([data.building_ids[b] for b in others]))
             stored = where / f"without_{data.building_ids[k]}{store.SUFFIX}"
             jobs.append((k, others, training, stored))
-        found = {k: store.find(p, leads, store.recipe(model), t) for k, _, t, p in jobs}
-        missing = [job for job in jobs if found[job[0]] is None]
-        if missing:
-            where.mkdir(parents=True, exist_ok=True)
-            train = [
-                (model.settings(), load[:, o], solar[:, o], exog, t, str(p))
-                for _, o, t, p in missing
-            ]
-            for _ in tqdm(
-                _map_folds(train, workers),
-                total=len(train),
-                desc="residual library (building out)",
-                disable=not progress,
-            ):
-                pass
-        for k, _, training, stored in jobs:
-            fold = found[k]
-            if fold is None:
-                fold = store.find(stored, leads, store.recipe(model), training)
-            if fold is None:
-                raise RuntimeError(f"residual library: fold model {stored} was not written")
-            forecast = fold.predict_origins(load[:, [k]], solar[:, [k]], exog, origins, leads)
-            actual = net[origins[:, None] + np.arange(leads), k]
-            out[:, k] = (actual - forecast[:, 0]) / level[:, k, None]
+        missing = [job for job in jobs if store.find(job[3], leads, recipe, job[2]) is None]
+        left = {k: set(range(1, leads + 1)) for k, *_ in missing}
+        parts: dict[int, dict[int, tuple]] = {k: {} for k in left}
+        out = np.empty((origins.size, n_buildings, leads))
+
+        def errors_of(k):  # the task that measures fold k's errors, once it is stored
+            _, _, training, stored = jobs[k]
+            return _fold_errors, (str(stored), k, leads, recipe, training, origins)
+
+        def then(task, result):  # what a finished task leads to: the new tasks, first in line
+            bar.update()
+            fn, args = task[:2]
+            if fn is _fold_errors:
+                out[:, args[1]] = result
+                return []
+            k, lead = task[2], args[2]
+            parts[k][lead] = result
+            left[k].discard(lead)
+            if left[k]:
+                return []
+            where.mkdir(parents=True, exist_ok=True)  # the fold is whole: join and keep it
+            whole = [parts[k].pop(j) for j in range(1, leads + 1)]
+            store.save(parallel.joined(settings, EXOGENOUS_COLUMNS, whole, jobs[k][2]), jobs[k][3])
+            return [errors_of(k)]
+
+        tasks = [errors_of(k) for k, *_ in jobs if k not in left]
+        tasks += [
+            (parallel.fit_lead, (settings, others, lead), k)
+            for k, others, _, _ in missing
+            for lead in range(1, leads + 1)
+        ]
+        with tqdm(
+            total=len(tasks) + len(missing),
+            desc="residual library (building out)",
+            disable=not progress,
+        ) as bar:
+            arrays = (load, solar, exog, EXOGENOUS_COLUMNS)
+            with parallel.Workers(workers, len(tasks), arrays) as pool:
+                pool.run(tasks, then)
     return ResidualLibrary(origins, out)
 
 
-def _fit_fold(settings, load, solar, exog, training, path) -> str:
-    """Train one fold model with ``settings`` and save it to ``path`` (a worker's task)."""
-    from ems_sim.dataset import EXOGENOUS_COLUMNS
+def _fold_errors(path, k, leads, recipe, training, origins) -> np.ndarray:
+    """Building k's error trajectories [O, leads] with the fold model that never saw it, in
+    units of its level (a worker's task).
+    """
+    from . import parallel, store
 
-    from . import store
-    from .model import NetLoadForecaster
-
-    fold = NetLoadForecaster.from_settings(settings).fit(
-        load, solar, exog, EXOGENOUS_COLUMNS, progress=False, training=training
-    )
-    store.save(fold, path)
-    return path
-
-
-def _map_folds(tasks, workers: int | None):
-    """Run :func:`_fit_fold` on each task, in processes where allowed; yields as they end."""
-    workers = min(len(tasks), workers or os.cpu_count() or 1)
-    if workers <= 1 or multiprocessing.current_process().daemon:
-        for task in tasks:
-            yield _fit_fold(*task)
-        return
-    context = multiprocessing.get_context("spawn")  # no fork of a process with threads
-    with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context) as pool:
-        for future in concurrent.futures.as_completed(
-            [pool.submit(_fit_fold, *task) for task in tasks]
-        ):
-            yield future.result()
+    load, solar, exog, _ = parallel.shared()
+    fold = store.find(path, leads, recipe, training)
+    if fold is None:
+        raise RuntimeError(f"residual library: fold model {path} was not written")
+    forecast = fold.predict_origins(load[:, [k]], solar[:, [k]], exog, origins, leads)[:, 0]
+    net = load[:, k] - solar[:, k]
+    actual = net[origins[:, None] + np.arange(leads)]
+    return (actual - forecast) / load_level(load[:, [k]], origins)
 
 
 def folds_path(model, model_path, phase: str = "1") -> pathlib.Path:
-    """Where the cross-fitting folds of ``model``'s recipe are kept beside its file: one folder per
-    phase and settings (the lead count aside), shared by every lead count.
+    """Where the cross-fitting folds of ``model``'s library are kept beside its file: one folder
+    per phase and fold settings (the lead count aside), shared by every lead count.
     """
     from . import store
+    from .model import NetLoadForecaster
 
-    recipe = json.dumps(store.recipe(model), sort_keys=True).encode()
+    fold = NetLoadForecaster.from_settings(fold_settings(model))
+    recipe = json.dumps(store.recipe(fold), sort_keys=True).encode()
     digest = hashlib.sha256(recipe).hexdigest()[:12]
     return pathlib.Path(model_path).parent / "residual_folds" / f"phase{phase}_{digest}"
 
@@ -278,16 +296,23 @@ def residual_library_path(model_path) -> pathlib.Path:
 
 
 def model_digest(model_path) -> str:
-    """Short digest of a model file's bytes: the ``source`` a library records."""
+    """Short digest of a model file's bytes."""
     return hashlib.sha256(pathlib.Path(model_path).read_bytes()).hexdigest()[:16]
+
+
+def library_source(model, model_path) -> str:
+    """The ``source`` a library records: the model file's digest and its folds' folder (their
+    phase and settings), so a retrained model or other fold settings get a new library.
+    """
+    return f"{model_digest(model_path)}/{folds_path(model, model_path).name}"
 
 
 def load_or_fit_library(model, model_path, progress: bool = True) -> ResidualLibrary:
     """The library beside the model file, fitted and saved first if missing, unreadable or fitted
-    for another model file (a retrained model gets a new library).
+    for another model file or other folds (:func:`library_source`).
     """
     path = residual_library_path(model_path)
-    digest = model_digest(model_path)
+    digest = library_source(model, model_path)
     if path.exists():
         try:
             library = ResidualLibrary.load(path)

@@ -6,6 +6,7 @@ import numpy as np
 
 from ems_sim.dataset import EXOGENOUS_COLUMNS, load_phase
 
+from . import parallel
 from .features import WINDOW
 from .model import NetLoadForecaster
 
@@ -27,14 +28,15 @@ def train_from_phase(
 
 
 def _fit_all(model: NetLoadForecaster, data, path, progress: bool) -> NetLoadForecaster:
-    """Fit ``model`` on every step of ``data``; save it to ``path`` if given."""
-    model.fit(
+    """``model`` fitted on every step of ``data`` (on every core); saved to ``path`` if given."""
+    model = parallel.fit(
+        model,
         data.non_shiftable_load_kwh,
         data.solar_generation_kwh,
         data.exogenous,
         EXOGENOUS_COLUMNS,
-        progress=progress,
-        training=describe(data),
+        describe(data),
+        progress,
     )
     if path is not None:
         from . import store
@@ -109,8 +111,8 @@ def train_on_site(
     report = {"site": data.phase, "steps": int(data.n_steps), "step_minutes": data.step_minutes}
     split = int(data.n_steps * (1 - validation_fraction))
     if validation_fraction > 0 and split >= need and data.n_steps - split >= n_leads + 1:
-        early = NetLoadForecaster(n_leads, seed=seed, steps_per_hour=s, **model_options)
-        early.fit(
+        early = parallel.fit(
+            NetLoadForecaster(n_leads, seed=seed, steps_per_hour=s, **model_options),
             data.non_shiftable_load_kwh[:split],
             data.solar_generation_kwh[:split],
             data.exogenous[:split],
