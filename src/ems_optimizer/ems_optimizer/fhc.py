@@ -314,7 +314,7 @@ class FhcProblem:
             out = district.max() + power.sum() + 1.0
             values["peak_icpt"] = district - np.where(np.isfinite(ref), ref, out)
             values["peak_cost"] = self.peak_weight * weights / base_k
-        if "terminal" in self._p_sizes:
+        if "terminal" in self._p_sizes:  # also what the objective below subtracts
             values["terminal"] = terminal_values(
                 self.terminal_value, eta, weights, price, carbon, base_p, base_e
             )
@@ -344,10 +344,7 @@ class FhcProblem:
             rise = (forecast.sum(axis=1) + energy.sum(axis=0) - ref).max(axis=1, initial=0.0)
             objective += self.peak_weight * float(weights @ rise) / peak_base(ref)
         if self.terminal_value:
-            value = terminal_values(
-                self.terminal_value, eta, weights, price, carbon, base_p, base_e
-            )
-            objective -= float(value @ soc[:, -1])
+            objective -= float(values["terminal"] @ soc[:, -1])
         return FhcSolution(energy, soc, objective, status, solve_time, self.solver)
 
 
