@@ -2,7 +2,8 @@
 
     source scripts/env.sh
     python benchmarks/bench_scale.py --sizes 7,28,112 --instances 3
-    python benchmarks/bench_scale.py --sizes 7,28,112,448,1000 --reference-max 112
+    python benchmarks/bench_scale.py --sizes 7,14,28,56,112 --reference-max 56 \
+        --figure docs/figures/scale/scaling.png --json docs/figures/scale/scaling.json
 
 Districts come from the real buildings (`ems_site.district.tile` of CityLearn 2022 phase 3, the
 `district` key of `ems run`), so every size has real load, PV and battery shapes. An instance is
@@ -11,18 +12,23 @@ next H hours, and N equiprobable scenarios of each building's net load, the true
 (1 + 0.2 z) with z seeded standard normal draws (the shape of `gaussian_proportional`). Each size
 is solved by FhcProblem with the default solver (built once, re-solved) and, up to
 --reference-max buildings, as the independently written plain LP of tests/reference_lp.py by
-HiGHS's interior point (timing only linprog). Prints per size the median ms per solve, the
-reference's, the largest objective gap, the size of one forecast message (float64, and float32),
-the peak memory, and at the end the growth exponent of our time (least squares on log time
-against log buildings).
+HiGHS's interior point (timing only linprog). Each size runs in its own process (so
+its peak memory is its own): prints per size the one-off build time of the CasADi problem, the
+median ms per solve, the reference's, the largest objective gap, the size of one forecast message
+(float64, and float32), both processes' peak memory, and at the end the growth exponent of our
+time (least squares on log time against log buildings). --figure draws time and memory against
+buildings; --json keeps every number with the arguments.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import multiprocessing
 import pathlib
 import resource
 import sys
+import time
 
 import numpy as np
 
@@ -77,6 +83,88 @@ def peak_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+def measure_ours(b: int, args) -> dict:
+    """Build and solve one size (run in a fresh process, so its peak memory is its own)."""
+    insts = instances(tile(community_data(phase="3"), b, args.seed), *_shape(args))
+    start = time.perf_counter()
+    problem = FhcProblem(b, args.horizon, args.scenarios, SWITCHING_WEIGHT, solver=args.solver)
+    build_s = time.perf_counter() - start
+    sols = [problem.solve(**inst) for inst in insts]
+    return dict(
+        build_s=build_s,
+        ms=float(np.median([1e3 * s.solve_time_s for s in sols])),
+        objectives=[s.objective for s in sols],
+        statuses=[s.status for s in sols],
+        peak_mb=peak_mb(),
+    )
+
+
+def measure_reference(b: int, args) -> dict:
+    """The same instances by HiGHS (a fresh process too)."""
+    insts = instances(tile(community_data(phase="3"), b, args.seed), *_shape(args))
+    refs = [reference(inst) for inst in insts]
+    return dict(
+        ms=float(np.median([r[0] for r in refs])),
+        objectives=[r[1] for r in refs],
+        peak_mb=peak_mb(),
+    )
+
+
+def _shape(args):
+    return args.scenarios, args.horizon, args.instances, args.seed
+
+
+def in_child(fn, *args):
+    """fn(*args) in a spawned process: its result dict."""
+    ctx = multiprocessing.get_context("spawn")
+    with ctx.Pool(1) as pool:
+        return pool.apply(fn, args)
+
+
+def figure(rows: list[dict], path: pathlib.Path, args) -> None:
+    """Time per solve and peak memory against buildings, ours beside the reference."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    b = [r["buildings"] for r in rows]
+    fig, (ax_t, ax_m) = plt.subplots(1, 2, figsize=(11, 4.2))
+    ours_s = [r["ours"]["ms"] / 1e3 for r in rows]
+    ax_t.loglog(b, ours_s, "o-", label=f"ours ({args.solver}), solve")
+    ax_t.loglog(b, [r["ours"]["build_s"] for r in rows], "s--", label="ours, one-off build")
+    ref = [r for r in rows if r.get("reference")]
+    if ref:
+        ax_t.loglog(
+            [r["buildings"] for r in ref],
+            [r["reference"]["ms"] / 1e3 for r in ref],
+            "^-",
+            label="HiGHS interior point, solve",
+        )
+    ax_t.loglog([1000], [2.0], "k*", ms=10, label="goal: 1,000 buildings in 2 s")
+    ax_t.set(xlabel="buildings", ylabel="seconds", title="time per FHC solve")
+    ax_t.legend(fontsize=8)
+    ax_m.loglog(b, [r["ours"]["peak_mb"] for r in rows], "o-", label="ours (process peak)")
+    if ref:
+        ax_m.loglog(
+            [r["buildings"] for r in ref],
+            [r["reference"]["peak_mb"] for r in ref],
+            "^-",
+            label="HiGHS (process peak)",
+        )
+    ax_m.set(xlabel="buildings", ylabel="MB", title="peak memory of one size")
+    ax_m.legend(fontsize=8)
+    fig.suptitle(
+        f"N = {args.scenarios} scenarios, H = {args.horizon} h, switching costs, "
+        f"median of {args.instances} instances (districts tiled from phase 3)",
+        fontsize=9,
+    )
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -88,45 +176,53 @@ def main() -> None:
     parser.add_argument("--solver", default="piqp")
     parser.add_argument("--reference-max", type=int, default=112, help="HiGHS up to this size")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--figure", help="write the scaling figure (PNG) here")
+    parser.add_argument("--json", help="write every measurement and these arguments here")
     args = parser.parse_args()
     sizes = [int(s) for s in args.sizes.split(",")]
-    phase = community_data(phase="3")
     n, h = args.scenarios, args.horizon
     print(
         f"FHC {args.solver} vs HiGHS interior point, N={n} scenarios, H={h} h, switching costs, "
-        f"{args.instances} instances per size (districts tiled from phase 3)"
+        f"{args.instances} instances per size (districts tiled from phase 3), "
+        "each size in its own process",
+        flush=True,
     )
     print(
-        f"{'buildings':>9} {'ours ms':>9} {'HiGHS ms':>10} {'ratio':>7} {'max rel gap':>12} "
-        f"{'msg MB f64':>10} {'f32':>6} {'peak MB':>8}"
+        f"{'buildings':>9} {'build s':>8} {'ours ms':>9} {'HiGHS ms':>10} {'ratio':>7} "
+        f"{'max rel gap':>12} {'msg MB f64':>10} {'f32':>6} {'ours MB':>8} {'HiGHS MB':>9}",
+        flush=True,
     )
-    ours = []
+    rows = []
     for b in sizes:
-        insts = instances(tile(phase, b, args.seed), n, h, args.instances, args.seed)
-        problem = FhcProblem(b, h, n, SWITCHING_WEIGHT, solver=args.solver)
-        ms, objs = [], []
-        for inst in insts:
-            sol = problem.solve(**inst)
-            ms.append(1e3 * sol.solve_time_s)
-            objs.append(sol.objective)
-        ours.append(np.median(ms))
-        ref_ms, gap = "", ""
+        ours = in_child(measure_ours, b, args)
+        row = {"buildings": b, "ours": ours}
+        ref_ms, gap, ratio, ref_mb = f"{'-':>10}", f"{'-':>12}", f"{'-':>7}", f"{'-':>9}"
         if b <= args.reference_max:
-            refs = [reference(inst) for inst in insts]
-            ref_med = np.median([r[0] for r in refs])
-            gaps = [abs(o - r[1]) / max(abs(r[1]), 1e-12) for o, r in zip(objs, refs)]
-            ref_ms, gap = f"{ref_med:10.1f}", f"{max(gaps):12.2e}"
-            ratio = f"{ref_med / np.median(ms):6.1f}x"
-        else:
-            ref_ms, gap, ratio = f"{'-':>10}", f"{'-':>12}", f"{'-':>7}"
+            ref = in_child(measure_reference, b, args)
+            row["reference"] = ref
+            pairs = zip(ours["objectives"], ref["objectives"])
+            gaps = [abs(o - r) / max(abs(r), 1e-12) for o, r in pairs]
+            row["max_rel_gap"] = max(gaps)
+            ref_ms, gap = f"{ref['ms']:10.1f}", f"{max(gaps):12.2e}"
+            ratio, ref_mb = f"{ref['ms'] / ours['ms']:6.1f}x", f"{ref['peak_mb']:9.0f}"
         msg = b * n * h  # the scenario array of one forecast message
         print(
-            f"{b:9d} {np.median(ms):9.1f} {ref_ms} {ratio} {gap} "
-            f"{msg * 8 / 1e6:10.2f} {msg * 4 / 1e6:6.2f} {peak_mb():8.0f}"
+            f"{b:9d} {ours['build_s']:8.1f} {ours['ms']:9.1f} {ref_ms} {ratio} {gap} "
+            f"{msg * 8 / 1e6:10.2f} {msg * 4 / 1e6:6.2f} {ours['peak_mb']:8.0f} {ref_mb}",
+            flush=True,
         )
+        rows.append(row)
+    summary = {"args": vars(args), "sizes": rows}
     if len(sizes) > 1:
-        slope = np.polyfit(np.log(sizes), np.log(ours), 1)[0]
+        slope = float(np.polyfit(np.log(sizes), np.log([r["ours"]["ms"] for r in rows]), 1)[0])
+        summary["growth_exponent"] = slope
         print(f"growth exponent of ours, {sizes[0]} to {sizes[-1]} buildings: {slope:.2f}")
+    if args.json:
+        pathlib.Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        pathlib.Path(args.json).write_text(json.dumps(summary, indent=2))
+    if args.figure:
+        figure(rows, pathlib.Path(args.figure), args)
+        print(f"figure: {args.figure}")
 
 
 if __name__ == "__main__":
