@@ -155,7 +155,9 @@ class FhcProblem:
             self._p_sizes.update(peak_icpt=N * H, peak_cost=N)
         if self.terminal_value:  # the value per kWh left in each battery at the end
             self._p_sizes.update(terminal=B)
-        p = ca.SX.sym("p", sum(self._p_sizes.values()))
+        # MX, not SX: the solver gets the same matrices bit for bit, but building them from an
+        # SX graph of every scalar grew about quadratically with the district (docs/results.md).
+        p = ca.MX.sym("p", sum(self._p_sizes.values()))
         par, i = {}, 0
         for name, size in self._p_sizes.items():
             par[name], i = p[i : i + size], i + size
@@ -174,7 +176,7 @@ class FhcProblem:
             return ca.vec(ca.repmat(u, 1, n).T)
 
         x_sizes = [B * H] * 3 + [H, H, B * H] + ([H] if ramp else []) + ([N] if peak else [])
-        x = ca.SX.sym("x", sum(x_sizes))
+        x = ca.MX.sym("x", sum(x_sizes))
         parts = ca.vertsplit(x, list(np.cumsum([0] + x_sizes)))
         c, d, soc = (mat(v, B, H) for v in parts[:3])
         X, u_p, u_e = parts[3], parts[4], parts[5]
