@@ -155,8 +155,8 @@ class FhcProblem:
             self._p_sizes.update(peak_icpt=N * H, peak_cost=N)
         if self.terminal_value:  # the value per kWh left in each battery at the end
             self._p_sizes.update(terminal=B)
-        # MX, not SX: the solver gets the same matrices bit for bit, but building them from an
-        # SX graph of every scalar grew about quadratically with the district (docs/results.md).
+        # MX, not SX: building from an SX graph of every scalar grew about quadratically with the
+        # district; MX gave the same plans bit for bit wherever compared (docs/results.md).
         p = ca.MX.sym("p", sum(self._p_sizes.values()))
         par, i = {}, 0
         for name, size in self._p_sizes.items():
