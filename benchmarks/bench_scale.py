@@ -14,9 +14,12 @@ is solved by FhcProblem with the default solver (built once, re-solved) and, up 
 --reference-max buildings, as the independently written plain LP of tests/reference_lp.py by
 HiGHS's interior point (timing only linprog). Each size runs in its own process (so
 its peak memory is its own): prints per size the one-off build time of the CasADi problem, the
-median ms per solve, the reference's, the largest objective gap, the size of one forecast message
-(float64, and float32), both processes' peak memory, and at the end the growth exponent of our
-time (least squares on log time against log buildings). --figure draws time and memory against
+median ms per solve, the reference's, the largest objective gap, both processes' peak memory, and
+what the instances' forecasts weigh: one ScenarioForecast message (serialised by rclpy), and what
+it takes in a bag (written by the run's own recorder, MCAP zstd chunks) at full precision and at
+the precision a fan travels with (`ems_core.contract.fan_precision`), with that stored size times
+8,760 hours; at the end the growth exponent of our time (least squares on log time against log
+buildings). --figure draws time and memory against
 buildings; --json keeps every number with the arguments.
 """
 
@@ -28,11 +31,13 @@ import multiprocessing
 import pathlib
 import resource
 import sys
+import tempfile
 import time
 
 import numpy as np
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "tests"))
+from ems_core.contract import FORECAST, fan_precision  # noqa: E402
 from ems_core.settings import SPECS  # noqa: E402
 from ems_optimizer.factory import SWITCHING_WEIGHT  # noqa: E402
 from ems_optimizer.fhc import FhcProblem  # noqa: E402
@@ -83,9 +88,37 @@ def peak_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+def stored_mb(insts, building_ids, precise: bool) -> tuple[float, float]:
+    """(serialised MB, MB in a bag) per forecast message of these instances' scenarios, at full
+    precision or at the contract's fan precision (module docstring)."""
+    from builtin_interfaces.msg import Time
+    from rclpy.serialization import serialize_message
+
+    from ems_forecaster.forecaster_node import forecast_msg
+    from ems_forecaster.service import IssuedForecast
+    from ems_sim.bag import BagRecorder
+
+    with tempfile.TemporaryDirectory() as tmp:
+        bag = BagRecorder(pathlib.Path(tmp) / "bag", topics=[FORECAST.name])
+        raw = 0
+        for k, inst in enumerate(insts):
+            fan = inst["forecast"] if precise else fan_precision(inst["forecast"])
+            n = fan.shape[0]
+            fc = IssuedForecast(k, k + 1, fan.mean(axis=0), fan, np.full(n, 1 / n), "bench")
+            cdr = serialize_message(forecast_msg(fc, building_ids, Time()))
+            raw += len(cdr)
+            bag.write(FORECAST.name, k, cdr)
+        bag.close()
+        stored = sum(f.stat().st_size for f in (pathlib.Path(tmp) / "bag").glob("*.mcap"))
+    return raw / len(insts) / 1e6, stored / len(insts) / 1e6
+
+
 def measure_ours(b: int, args) -> dict:
     """Build and solve one size (run in a fresh process, so its peak memory is its own)."""
-    insts = instances(tile(community_data(phase="3"), b, args.seed), *_shape(args))
+    data = tile(community_data(phase="3"), b, args.seed)
+    insts = instances(data, *_shape(args))
+    msg_mb, full_mb = stored_mb(insts, data.building_ids, precise=True)
+    fan_mb = stored_mb(insts, data.building_ids, precise=False)[1]
     start = time.perf_counter()
     problem = FhcProblem(b, args.horizon, args.scenarios, SWITCHING_WEIGHT, solver=args.solver)
     build_s = time.perf_counter() - start
@@ -96,6 +129,9 @@ def measure_ours(b: int, args) -> dict:
         objectives=[s.objective for s in sols],
         statuses=[s.status for s in sols],
         peak_mb=peak_mb(),
+        message_mb=msg_mb,
+        stored_mb_full=full_mb,
+        stored_mb_fan=fan_mb,
     )
 
 
@@ -189,7 +225,8 @@ def main() -> None:
     )
     print(
         f"{'buildings':>9} {'build s':>8} {'ours ms':>9} {'HiGHS ms':>10} {'ratio':>7} "
-        f"{'max rel gap':>12} {'msg MB f64':>10} {'f32':>6} {'ours MB':>8} {'HiGHS MB':>9}",
+        f"{'max rel gap':>12} {'ours MB':>8} {'HiGHS MB':>9} {'msg MB':>8} {'bag MB':>7} "
+        f"{'fan prec.':>9} {'GB/year':>8}",
         flush=True,
     )
     rows = []
@@ -205,10 +242,11 @@ def main() -> None:
             row["max_rel_gap"] = max(gaps)
             ref_ms, gap = f"{ref['ms']:10.1f}", f"{max(gaps):12.2e}"
             ratio, ref_mb = f"{ref['ms'] / ours['ms']:6.1f}x", f"{ref['peak_mb']:9.0f}"
-        msg = b * n * h  # the scenario array of one forecast message
         print(
             f"{b:9d} {ours['build_s']:8.1f} {ours['ms']:9.1f} {ref_ms} {ratio} {gap} "
-            f"{msg * 8 / 1e6:10.2f} {msg * 4 / 1e6:6.2f} {ours['peak_mb']:8.0f} {ref_mb}",
+            f"{ours['peak_mb']:8.0f} {ref_mb} {ours['message_mb']:8.3f} "
+            f"{ours['stored_mb_full']:7.3f} {ours['stored_mb_fan']:9.3f} "
+            f"{ours['stored_mb_fan'] * 8760 / 1e3:8.2f}",
             flush=True,
         )
         rows.append(row)

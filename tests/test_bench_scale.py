@@ -34,4 +34,7 @@ def test_bench_scale_writes_table_json_and_figure(tmp_path):
         assert row["ours"]["statuses"] == ["optimal"]
         assert row["max_rel_gap"] <= 1e-6  # the same optimum as HiGHS on the plain LP
         assert row["ours"]["peak_mb"] > 0 and row["reference"]["peak_mb"] > 0
+        # The fan at contract precision is stored smaller than at full precision.
+        assert row["ours"]["message_mb"] > 0
+        assert 0 < row["ours"]["stored_mb_fan"] < row["ours"]["stored_mb_full"]
     assert out_png.stat().st_size > 10_000

@@ -1,11 +1,26 @@
 """The ROS contract (ems_core.contract): latest-value semantics for the forecast and the plan,
 relative names under a namespace, one QoS per topic."""
 
+import math
 import time
 
+import hypothesis.extra.numpy as hnp
+import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from ems_core.contract import CLOCK, FORECAST, OBSERVATION, PLAN, TOPICS, publisher, subscription
+from ems_core.contract import (
+    CLOCK,
+    FORECAST,
+    OBSERVATION,
+    PLAN,
+    SCENARIO_BITS,
+    TOPICS,
+    fan_precision,
+    publisher,
+    subscription,
+)
 
 
 def spin_until(executor, predicate, timeout_s=10.0):
@@ -72,3 +87,74 @@ def test_every_topic_has_one_qos_and_only_latched_ones_a_latest_reader():
             with pytest.raises(ValueError, match=t.name):
                 t.latest_qos()
     assert CLOCK.qos().depth == 10
+
+
+# --- the precision a scenario fan travels with -------------------------------------------------
+
+# normal floats and zero (a subnormal's bits are not significant bits: see fan_precision)
+finite = st.floats(allow_nan=False, allow_infinity=False, allow_subnormal=False, width=64)
+
+
+def _significant_bits(x: float) -> int:
+    """The number of significant bits of x's mantissa (0 for zero)."""
+    if x == 0.0:
+        return 0
+    mantissa, _ = math.frexp(abs(x))  # in [0.5, 1)
+    numerator = mantissa.as_integer_ratio()[0]
+    return numerator.bit_length()
+
+
+@given(
+    hnp.arrays(np.float64, st.integers(1, 50), elements=finite.filter(lambda v: abs(v) < 1e300))
+)
+@settings(max_examples=200, deadline=None, database=None)
+def test_a_fan_keeps_13_significant_bits_within_half_a_unit(values):
+    rounded = fan_precision(values)
+    assert SCENARIO_BITS == 13 and rounded.dtype == np.float64 and rounded.shape == values.shape
+    # within half a unit of the 13th bit: relative error <= 2**-13 (exactly, not approximately)
+    err = np.abs(rounded - values)
+    assert np.all(err <= np.abs(values) * 2.0**-13)
+    assert all(_significant_bits(v) <= 13 for v in rounded.tolist())
+    assert np.array_equal(np.sign(rounded), np.sign(values))  # sign and zero kept
+    assert np.array_equal(fan_precision(rounded), rounded)  # idempotent
+    order = np.argsort(values, kind="stable")
+    assert np.all(np.diff(rounded[order]) >= 0)  # order kept (never crossed)
+
+
+def test_fan_precision_rounds_half_away_from_zero_and_carries_into_the_exponent():
+    one_ulp = 2.0**-12  # the 13th significant bit of a value in [1, 2)
+    assert fan_precision(np.array([1 + one_ulp / 2]))[0] == 1 + one_ulp  # a half rounds up
+    assert fan_precision(np.array([-(1 + one_ulp / 2)]))[0] == -(1 + one_ulp)
+    assert fan_precision(np.array([1 + one_ulp / 2 - 2**-40]))[0] == 1.0
+    assert fan_precision(np.array([np.nextafter(2.0, 0.0)]))[0] == 2.0  # carry: 1.11..1 -> 2
+    assert fan_precision(np.array([3.14159265358979]), bits=53)[0] == 3.14159265358979
+    with pytest.raises(ValueError, match="bits"):
+        fan_precision(np.ones(2), bits=0)
+
+
+def test_a_fan_at_its_precision_takes_about_a_third_of_the_bag(tmp_path):
+    """75 scenarios x 7 buildings x 24 leads, noisy like a real fan: written by the run's own
+    recorder (MCAP, zstd chunks), the rounded fan takes well under half the full one."""
+    from builtin_interfaces.msg import Time
+    from rclpy.serialization import serialize_message
+
+    from ems_forecaster.forecaster_node import forecast_msg
+    from ems_forecaster.service import IssuedForecast
+    from ems_sim.bag import BagRecorder
+
+    rng = np.random.default_rng(0)
+    point = rng.uniform(-5.0, 15.0, (7, 24))
+
+    def stored(name, transform):
+        bag = BagRecorder(tmp_path / name, topics=[FORECAST.name])
+        for k in range(10):
+            fan = transform(point * (1 + 0.2 * rng.standard_normal((75, 7, 24))))
+            fc = IssuedForecast(k, k + 1, point, fan, np.full(75, 1 / 75), "test")
+            bag.write(
+                FORECAST.name, k, serialize_message(forecast_msg(fc, list("abcdefg"), Time()))
+            )
+        bag.close()
+        return sum(f.stat().st_size for f in (tmp_path / name).glob("*.mcap"))
+
+    full, rounded = stored("full", lambda f: f), stored("fan", fan_precision)
+    assert rounded < 0.45 * full, (rounded, full)

@@ -231,6 +231,31 @@ def test_service_issues_equiprobable_scenarios():
     assert service.on_observation(2, [1, 1], [0, 0], np.zeros(len(EXOGENOUS_COLUMNS))) is None
 
 
+def test_service_issues_the_fan_at_the_contract_precision_and_the_point_whole():
+    """The service rounds a fan once, where it issues it; a point, and a fan that is the point
+    repeated, keep every bit."""
+    from ems_core.contract import fan_precision
+
+    class Precise:
+        def observe(self, *args):
+            pass
+
+        def forecast(self, origin, n):
+            return np.full((2, n), np.pi)
+
+    def service(generator):
+        return ForecastService(Precise(), 1, 3, 1, "x", generator=generator)
+
+    exo = np.zeros(len(EXOGENOUS_COLUMNS))
+    fc = service(GaussianProportional(5, seed=0)).on_observation(1, [1, 1], [0, 0], exo)
+    drawn = GaussianProportional(5, seed=0).draw(1, np.full((2, 3), np.pi))
+    assert np.array_equal(fc.scenarios, fan_precision(drawn))
+    assert not np.array_equal(fc.scenarios, drawn)  # it did round
+    assert np.all(fc.point == np.pi)
+    repeated = service(PerfectScenarios(4)).on_observation(1, [1, 1], [0, 0], exo)
+    assert np.all(repeated.scenarios == np.pi)
+
+
 def test_factory_perfect_generator_and_residual_library_beside_the_model(tmp_path):
     params = dict(phase="3", buildings="", start_step=0, v_f=1, horizon=4, seed=0, n_scenarios=3)
     perfect = make_forecast_service({**params, "forecast": "scenarios", "generator": "perfect"})
@@ -270,7 +295,8 @@ def test_factory_perfect_generator_and_residual_library_beside_the_model(tmp_pat
         )
     assert fc.method == "lgbm+linear/residual_trajectories"
     errors = (fc.scenarios - fc.point) / service.level()[None, :, None]
-    assert np.all(np.floor(errors / 100.0) == 3)  # origin 3: the library's hour-3 trajectories
+    # origin 3: the library's hour-3 trajectories (round: the fan travels at 13 significant bits)
+    assert np.all(np.round(errors / 100.0) == 3)
 
     # the level it scales by is the model's own normalising feature, also on a padded cold start
     online = OnlineForecaster(model)

@@ -10,11 +10,20 @@ QoS: reliable, keep-last ``depth`` (100) for every writer and for readers that n
 and the plan are also *latest values*: their writers are transient-local, and the readers that act
 on them (the optimiser, the community, the gateway) subscribe with ``latest_qos()``, depth 1, so a
 node that (re)joins gets the current one at once and never a backlog of stale ones.
+
+Scenario fans travel with ``SCENARIO_BITS`` significant bits (`fan_precision`): the forecaster
+rounds every scenario value once, when it issues a fan of N > 1, so the live graph, the in-process
+run and a replay all plan from the same numbers. The wire type stays float64, but the dropped
+bits are zeros, so the bag's zstd chunks shrink to about a third (docs/design.md section 3). A
+point forecast keeps full precision, and so does a fan that is only the point repeated (the
+oracle's `perfect` scenarios): repeats compress by themselves.
 """
 
 from __future__ import annotations
 
 import dataclasses
+
+import numpy as np
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,6 +85,28 @@ MEASURED_FIELDS = (
     "capacity_kwh",
     "nominal_power_kw",
 )
+
+# Significant bits kept of each scenario value (of float64's 53). 13 leave a relative error of at
+# most 2**-13 (1.2e-4), three orders of magnitude below a forecast's own error.
+SCENARIO_BITS = 13
+
+
+def fan_precision(values, bits: int = SCENARIO_BITS) -> np.ndarray:
+    """``values`` (finite) rounded to ``bits`` significant bits, half away from zero: the form in
+    which a scenario fan travels. The result is float64 with its low 53 - bits bits zero (for a
+    subnormal value, below 2.3e-308, that is within 2**(-1021 - bits) absolute, not relative).
+    """
+    if not 1 <= bits <= 53:
+        raise ValueError(f"bits: expected 1..53, got {bits}")
+    a = np.ascontiguousarray(values, dtype=np.float64)
+    if bits == 53:
+        return a.copy()
+    drop = np.uint64(53 - bits)
+    # Adding half a unit of the last kept place to the magnitude's bit pattern rounds it; a carry
+    # out of the mantissa moves into the exponent, as it should.
+    u = (a.view(np.uint64) + (np.uint64(1) << (drop - np.uint64(1)))) >> drop << drop
+    return u.view(np.float64)
+
 
 TOPICS = {t.name: t for t in (CLOCK, OBSERVATION, FORECAST, PLAN, METRICS, GATEWAY_EVENT)}
 SIM_TOPICS = (CLOCK.name, OBSERVATION.name, FORECAST.name, PLAN.name, METRICS.name)

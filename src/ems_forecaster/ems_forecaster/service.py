@@ -14,6 +14,8 @@ from typing import Callable
 
 import numpy as np
 
+from ems_core.contract import fan_precision
+
 
 @dataclasses.dataclass(frozen=True)
 class IssuedForecast:
@@ -37,6 +39,8 @@ class ForecastService:
 
     With a scenario ``generator`` each issue carries its N equiprobable scenarios around the point
     forecast; ``level`` (if given) returns the buildings' load levels the generator scales by.
+    The fan is issued at the contract's precision (`ems_core.contract.fan_precision`), here, so
+    that every consumer, in the graph or in process, sees the same values.
 
     Stability-aware revision (``revision_blend`` = w > 0): each fresh point forecast is blended
     with the previous issue on the target hours both cover, with a weight that rises linearly from
@@ -128,6 +132,8 @@ class ForecastService:
         else:
             level = None if self.level is None else self.level()
             scenarios = np.ascontiguousarray(self.generator.draw(step, point, level))
+            if not np.all(scenarios == point):  # the point repeated (the oracle's) stays exact
+                scenarios = fan_precision(scenarios)
         n = scenarios.shape[0]
         self._last = IssuedForecast(
             origin_step=step,
