@@ -18,6 +18,7 @@ from ems_core.contract import (
     SCENARIO_BITS,
     TOPICS,
     fan_precision,
+    float64_field,
     publisher,
     subscription,
 )
@@ -158,3 +159,38 @@ def test_a_fan_at_its_precision_takes_about_a_third_of_the_bag(tmp_path):
 
     full, rounded = stored("full", lambda f: f), stored("fan", fan_precision)
     assert rounded < 0.45 * full, (rounded, full)
+
+
+@given(
+    hnp.arrays(
+        st.sampled_from([np.float64, np.float32, np.int64]),
+        hnp.array_shapes(max_dims=3, max_side=6),
+    ),
+    st.booleans(),
+)
+@settings(max_examples=100, deadline=None, database=None)
+def test_a_field_from_float64_field_serialises_as_the_list_of_its_values(values, transposed):
+    """The fast setter path changes nothing a reader sees: the same values, bit for bit, as a list
+    of floats after a round trip through CDR, for any dtype, shape or memory order (NaN,
+    infinities and -0.0 included). (Whole CDR buffers are not compared: padding bytes are not
+    guaranteed.)"""
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    from ems_msgs.msg import ScenarioForecast
+
+    a = values.T if transposed else values
+    fast, slow = ScenarioForecast(), ScenarioForecast()
+    fast.scenarios = float64_field(a.ravel())
+    slow.scenarios = [float(v) for v in a.ravel()]
+    got, want = (
+        np.asarray(deserialize_message(serialize_message(m), ScenarioForecast).scenarios)
+        for m in (fast, slow)
+    )
+    assert got.dtype == want.dtype == np.float64
+    assert got.tobytes() == want.tobytes()
+
+
+def test_float64_field_keeps_nan_infinities_and_signed_zero():
+    field = float64_field(np.array([np.nan, np.inf, -np.inf, -0.0, 1e-310]))
+    assert math.isnan(field[0]) and field[1:3].tolist() == [math.inf, -math.inf]
+    assert math.copysign(1.0, field[3]) == -1.0 and field[4] == 1e-310

@@ -21,6 +21,7 @@ oracle's `perfect` scenarios): repeats compress by themselves.
 
 from __future__ import annotations
 
+import array
 import dataclasses
 
 import numpy as np
@@ -106,6 +107,16 @@ def fan_precision(values, bits: int = SCENARIO_BITS) -> np.ndarray:
     # out of the mantissa moves into the exponent, as it should.
     u = (a.view(np.uint64) + (np.uint64(1) << (drop - np.uint64(1)))) >> drop << drop
     return u.view(np.float64)
+
+
+def float64_field(values) -> array.array:
+    """``values`` as a ``float64[]`` message field takes them: an ``array.array('d')`` filled by
+    one copy of the bytes. A list would make the generated setter check every element in Python,
+    which for a fan of 1,000 buildings costs more than serialising it.
+    """
+    field = array.array("d")
+    field.frombytes(np.ascontiguousarray(values, dtype=np.float64).tobytes())
+    return field
 
 
 TOPICS = {t.name: t for t in (CLOCK, OBSERVATION, FORECAST, PLAN, METRICS, GATEWAY_EVENT)}

@@ -6,7 +6,7 @@ import numpy as np
 from rclpy.node import Node
 
 from ems_core import settings
-from ems_core.contract import FORECAST, OBSERVATION, publisher, subscription
+from ems_core.contract import FORECAST, OBSERVATION, float64_field, publisher, subscription
 from ems_core.node import spin
 from ems_msgs.msg import CommunityObservation, ScenarioForecast
 
@@ -22,9 +22,9 @@ def forecast_msg(fc, building_ids, stamp) -> ScenarioForecast:
     m.next_origin_step = fc.next_origin_step
     m.n_scenarios = fc.scenarios.shape[0]
     m.building_ids = list(building_ids)
-    m.point = fc.point.ravel().tolist()
-    m.scenarios = fc.scenarios.ravel().tolist()
-    m.weights = fc.weights.tolist()
+    m.point = float64_field(fc.point.ravel())
+    m.scenarios = float64_field(fc.scenarios.ravel())
+    m.weights = float64_field(fc.weights)
     m.method = fc.method
     return m
 

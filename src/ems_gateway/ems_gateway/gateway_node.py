@@ -586,12 +586,12 @@ class GatewayNode(LifecycleNode):
         m.efficiency = [b.efficiency for b in self.buildings]
         sd = self.site_data
         m.price_horizon = sd.price_horizon
-        m.price_per_kwh = sd.prices(step).tolist()
-        m.carbon_kg_per_kwh = sd.carbon(step).tolist()
+        m.price_per_kwh = contract.float64_field(sd.prices(step))
+        m.carbon_kg_per_kwh = contract.float64_field(sd.carbon(step))
         m.previous_price_per_kwh = sd.previous_price(step)
         m.previous_carbon_kg_per_kwh = sd.previous_carbon(step)
         m.exogenous_names = list(sd.exogenous_names)
-        m.exogenous_values = sd.exogenous(step).tolist()
+        m.exogenous_values = contract.float64_field(sd.exogenous(step))
         m.done = False
         return m
 

@@ -6,7 +6,14 @@ import numpy as np
 from rclpy.node import Node
 
 from ems_core import settings
-from ems_core.contract import FORECAST, OBSERVATION, PLAN, publisher, subscription
+from ems_core.contract import (
+    FORECAST,
+    OBSERVATION,
+    PLAN,
+    float64_field,
+    publisher,
+    subscription,
+)
 from ems_core.node import join_when_matched, spin
 from ems_core.status import SolveStatus
 from ems_msgs.msg import BatteryPlan, CommunityObservation, ScenarioForecast
@@ -135,8 +142,8 @@ class OptimizerNode(Node):
         m.commit_steps = plan.commit_steps
         m.forecast_origin_step = plan.forecast_origin_step
         m.building_ids = self.building_ids
-        m.energy_kwh = plan.energy_kwh.ravel().tolist()
-        m.soc_kwh = plan.soc_kwh.ravel().tolist()
+        m.energy_kwh = float64_field(plan.energy_kwh.ravel())
+        m.soc_kwh = float64_field(plan.soc_kwh.ravel())
         m.objective = plan.objective
         m.solve_time_s = plan.solve_time_s
         m.solver = plan.solver

@@ -24,6 +24,7 @@ from ems_core.contract import (
     METRICS,
     OBSERVATION,
     PLAN,
+    float64_field,
     publisher,
     subscription,
 )
@@ -55,7 +56,7 @@ def observation_msg(obs, stamp_ns: int) -> CommunityObservation:
         "carbon_kg_per_kwh",
         "exogenous_values",
     ):
-        setattr(m, field, getattr(obs, field).astype(float).tolist())
+        setattr(m, field, float64_field(getattr(obs, field)))
     m.price_horizon = len(obs.price_per_kwh)
     m.previous_price_per_kwh = obs.previous_price_per_kwh
     m.previous_carbon_kg_per_kwh = obs.previous_carbon_kg_per_kwh
