@@ -7,9 +7,10 @@
         --set hours=3 --out /tmp/graph_data_1000
 
 Runs ``ems run --mode graph`` (the real nodes, in a namespace of its own) and, beside it, a probe
-node in this process that subscribes to the observation, forecast and plan topics with the
-contract's QoS and notes when each message arrives (wall clock) and how many bytes it has. A
-thread samples the resident memory of the run's process tree every 0.5 s.
+node in this process (the run's ``--extra-readers``: its first hour waits for the probe). The
+probe subscribes to the observation, forecast and plan topics with the contract's QoS and notes
+when each message arrives (wall clock) and how many bytes it has. A thread samples the resident
+memory of the run's process tree every 0.5 s.
 
 Prints, per topic: messages, MB per message, and for each step k the delay from observation k to
 the forecast and the plan of origin k. A message *arrives within its step* when it comes before
@@ -215,7 +216,7 @@ def main(argv=None) -> int:
     env = graph_env()
     probe = Probe(env)
     cmd = [sys.executable, "-m", "ems_bringup.cli", "run", "--mode", "graph", "--quiet"]
-    cmd += ["--namespace", NAMESPACE, "--out", str(args.out)]
+    cmd += ["--namespace", NAMESPACE, "--out", str(args.out), "--extra-readers", "1"]
     for s in args.set:
         cmd += ["--set", s]
     t0 = time.perf_counter()

@@ -55,10 +55,12 @@ def test_bench_graph_data_measures_a_short_graph_run(tmp_path, small_model):
     assert "GB per 8,760 steps (extrapolated)" in run.stdout
     summary = json.loads(out_json.read_text())
     timing_ = summary["timing"]
-    assert timing_[OBS]["count"] >= 3
+    # 4 hours: the first uncontrolled, then 3 observations, forecasts and plans; the probe is one
+    # of the readers the first hour waits for (--extra-readers), so it misses none of them
+    assert timing_[OBS]["count"] == 3
     for name in (FC, PLAN):
         row = timing_[name]
-        assert row["matched"] >= 3
+        assert row["count"] == row["matched"] == 3
         assert row["before_next_observation"] == row["within_step"] == row["matched"]
     # 5 scenarios x 7 buildings x 24 leads of float64, and the point: at least 6,720 bytes
     assert timing_[FC]["mb_per_msg"] > 6720e-6

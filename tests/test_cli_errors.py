@@ -118,6 +118,7 @@ CASES = [
     ("run --out new --config empty", "cannot read"),
     ("run --out new --config bad.yaml", "not valid YAML"),
     ("run --out file.txt --mode inproc", "file.txt: is not a folder"),
+    ("run --out new --extra-readers -1", "--extra-readers: expected 0 or more, got -1"),
     ("run --out file.txt/sub --mode inproc", "file.txt: is not a folder"),
     ("sweep --grid v=1 --out new --config missing.yaml", "no such file"),
     ("sweep --grid v=1 --out new --config bad.yaml", "not valid YAML"),

@@ -74,6 +74,8 @@ def _run(args) -> int:
         _input_dir(args.site)
         args.set = [*args.set, f"site={args.site}"]
     cfg = load_config(args.config, args.set)
+    if args.extra_readers < 0:
+        raise ConfigError(f"--extra-readers: expected 0 or more, got {args.extra_readers}")
     if args.mode == "graph":  # a bad namespace stops before anything is written
         from .graph import GraphError, namespace_args
 
@@ -106,12 +108,13 @@ def _run(args) -> int:
             res["points"],
         )
     else:
-        from .graph import NODES
+        from .graph import NODES, observation_readers
 
         nodes, extra = NODES, {"rate": args.rate}
         if args.live:
             nodes = (*NODES[:-1], ("ems_bringup", "live_view_node"), NODES[-1])
             extra.update(live_port=args.live, live_host=args.live_host)
+        extra["expected_subscribers"] = observation_readers(nodes) + args.extra_readers
         result = _graph_run(cfg, out, args.quiet, nodes, extra, args.namespace)
     k = result["kpis"]
     print(
@@ -635,6 +638,14 @@ def main(argv=None) -> int:
         default="/",
         help="graph mode: the ROS namespace of the run's nodes and topics "
         "(e.g. /site_a; sites share a DDS domain apart)",
+    )
+    run.add_argument(
+        "--extra-readers",
+        type=int,
+        default=0,
+        metavar="N",
+        help="graph mode: observation readers of your own (a probe, a recorder) that the first "
+        "hour waits for, beside the run's nodes",
     )
     run.set_defaults(func=_run)
     sweep = sub.add_parser(

@@ -25,6 +25,13 @@ NODES = (  # package, executable; the clock owner (community) last, so it finds 
 )
 
 
+def observation_readers(nodes) -> int:
+    """How many observation readers the clock owner (the last node) waits for before its first
+    hour: every other node of the graph reads the observation (the live view too).
+    """
+    return len(nodes) - 1
+
+
 class GraphError(RuntimeError):
     """The node graph cannot start or a node failed; the message says which and why."""
 
