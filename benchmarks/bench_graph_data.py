@@ -13,9 +13,11 @@ when each message arrives (wall clock) and how many bytes it has. A thread sampl
 memory of the run's process tree every 0.5 s.
 
 Prints, per topic: messages, MB per message, and for each step k the delay from observation k to
-the forecast and the plan of origin k. A message *arrives within its step* when it comes before
-observation k + 1 (the community does not move on before it; a late one would make it act on
-the old plan) and within the site's control step (the wall time a real site allows). Then the
+the forecast and the plan of origin k, as the probe sees them, and how many came within the
+site's control step (the wall time a real site allows). The community's own record says whether
+each plan came in time for its hour: the hours its timeseries marks as a fallback
+(``ems_core.status``) are the ones a plan missed. (The probe's order of two writers' messages is
+not the community's, so "before observation k + 1" is not judged at the probe.) Then the
 bag's MB per simulated hour and that times 8,760 (a year, extrapolated), and the peak memory:
 the largest sum over the tree (shared pages counted once per process, so an upper bound) and the
 largest single process. --json keeps every number with the arguments.
@@ -127,8 +129,8 @@ class Probe:
 
 
 def timing(arrivals: dict, step_s: float) -> dict:
-    """Per topic: count, MB per message, delay from its observation (s) and whether it came before
-    the next observation and within ``step_s``."""
+    """Per topic: count, MB per message, the delay (s) from its observation, and how many came
+    within ``step_s``."""
     from ems_core.contract import OBSERVATION
 
     obs = {}
@@ -140,17 +142,10 @@ def timing(arrivals: dict, step_s: float) -> dict:
         sizes = [b for _, _, b in rows]
         row = dict(count=len(rows), mb_per_msg=float(np.mean(sizes)) / 1e6 if sizes else 0.0)
         if name != OBSERVATION.name:
-            delays, before_next = [], []
-            for step, t, _ in rows:
-                if step not in obs:
-                    continue
-                delays.append((t - obs[step]) / 1e9)
-                later = [s for s in steps if s > step]
-                before_next.append(not later or t < obs[later[0]])
+            delays = [(t - obs[step]) / 1e9 for step, t, _ in rows if step in obs]
             row.update(
                 delay_median_s=float(np.median(delays)) if delays else float("nan"),
                 delay_max_s=float(np.max(delays)) if delays else float("nan"),
-                before_next_observation=int(sum(before_next)),
                 within_step=int(sum(d < step_s for d in delays)),
                 matched=len(delays),
             )
@@ -160,12 +155,22 @@ def timing(arrivals: dict, step_s: float) -> dict:
     return out
 
 
-def step_minutes(timeseries: pathlib.Path) -> float:
-    """The run's control step in minutes (its timeseries' ``step_minutes``, else 60)."""
+def community_record(timeseries: pathlib.Path) -> dict:
+    """The run's control step (minutes; its timeseries' ``step_minutes``, else 60) and how many
+    of its hours acted on a plan, on a fallback, or were the uncontrolled first hour."""
     import pandas as pd
 
-    ts = pd.read_csv(timeseries, nrows=1)
-    return float(ts["step_minutes"].iloc[0]) if "step_minutes" in ts else 60.0
+    from ems_core.status import Applied, is_fallback_text
+
+    ts = pd.read_csv(timeseries)
+    status = ts.groupby("step")["plan_status"].first().astype(str)
+    minutes = float(ts["step_minutes"].iloc[0]) if "step_minutes" in ts else 60.0
+    return dict(
+        step_minutes=minutes,
+        steps=int(len(status)),
+        on_plan=int((status == Applied.PLAN.value).sum()),
+        fallback=int(status.map(is_fallback_text).sum()),
+    )
 
 
 def bag_mb(out: pathlib.Path) -> float:
@@ -179,7 +184,7 @@ def report(summary: dict) -> str:
         f"{summary['steps']} steps in {summary['wall_s']:.0f} s "
         f"({t['wall_s_per_step']:.1f} s per step; the site's step is {summary['step_s']:.0f} s)",
         f"{'topic':<18} {'msgs':>5} {'MB/msg':>8} {'median s':>9} {'max s':>7} "
-        f"{'before next':>12} {'within step':>12}",
+        f"{'within step':>12}",
     ]
     for name, row in t.items():
         if not isinstance(row, dict):
@@ -189,9 +194,14 @@ def report(summary: dict) -> str:
             n = row["matched"]
             line += (
                 f" {row['delay_median_s']:>9.2f} {row['delay_max_s']:>7.2f}"
-                f" {row['before_next_observation']:>6}/{n:<5} {row['within_step']:>6}/{n:<5}"
+                f" {row['within_step']:>6}/{n:<5}"
             )
         out.append(line)
+    c = summary["community"]
+    out.append(
+        f"the community acted on its plan in {c['on_plan']} of {c['steps']} hours "
+        f"({c['fallback']} fallback hours; the rest uncontrolled first hours)"
+    )
     out.append(
         f"bag {summary['bag_mb']:.1f} MB, {per_step:.2f} MB per step, "
         f"{per_step * 8760 / 1e3:.2f} GB per 8,760 steps (extrapolated)"
@@ -232,7 +242,8 @@ def main(argv=None) -> int:
         print(f"bench_graph_data: ems run exited {code}", file=sys.stderr)
         return code
 
-    step_s = 60.0 * step_minutes(args.out / "timeseries.csv")
+    record = community_record(args.out / "timeseries.csv")
+    step_s = 60.0 * record["step_minutes"]
     t = timing(probe.arrivals, step_s)
     hours = len({s for s, _, _ in probe.arrivals[next(iter(probe.arrivals))]})
     mb = bag_mb(args.out)
@@ -242,6 +253,7 @@ def main(argv=None) -> int:
         steps=hours,
         step_s=step_s,
         timing=t,
+        community=record,
         bag_mb=mb,
         bag_mb_per_step=mb / max(hours, 1),
         peak_tree_rss_mb=sampler.peak_sum,

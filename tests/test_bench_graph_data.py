@@ -17,17 +17,16 @@ OBS, FC, PLAN = "/ems/observation", "/ems/forecast", "/ems/plan"
 S = 1_000_000_000  # ns
 
 
-def test_a_plan_after_the_next_observation_or_the_step_is_late():
+def test_a_message_later_than_the_step_after_its_observation_is_counted_late():
     arrivals = {
         OBS: [(10, 0 * S, 100), (11, 5 * S, 100), (12, 10 * S, 100)],
         FC: [(10, 1 * S, 2_000_000), (11, 6 * S, 2_000_000), (12, 11 * S, 2_000_000)],
-        # the plan of 11 comes after observation 12; the one of 12 after a 3-second step
-        PLAN: [(10, 2 * S, 500), (11, 11 * S, 500), (12, 14 * S, 500)],
+        PLAN: [(10, 2 * S, 500), (11, 11 * S, 500), (12, 14 * S, 500), (99, 15 * S, 500)],
     }
     t = timing(arrivals, step_s=3.0)
-    assert t[FC]["before_next_observation"] == 3 and t[FC]["within_step"] == 3
-    assert t[PLAN]["before_next_observation"] == 2  # the last has no next one: on time
+    assert t[FC]["within_step"] == t[FC]["matched"] == 3
     assert t[PLAN]["within_step"] == 1  # 11 took 6 s, 12 took 4 s
+    assert t[PLAN]["matched"] == 3 and t[PLAN]["count"] == 4  # 99 has no observation
     assert t[PLAN]["delay_max_s"] == 6.0 and t[FC]["delay_median_s"] == 1.0
     assert t[FC]["mb_per_msg"] == 2.0 and t["wall_s_per_step"] == 5.0
 
@@ -61,7 +60,8 @@ def test_bench_graph_data_measures_a_short_graph_run(tmp_path, small_model):
     for name in (FC, PLAN):
         row = timing_[name]
         assert row["count"] == row["matched"] == 3
-        assert row["before_next_observation"] == row["within_step"] == row["matched"]
+        assert row["within_step"] == row["matched"]
+    assert summary["community"] == dict(step_minutes=60, steps=4, on_plan=3, fallback=0)
     # 5 scenarios x 7 buildings x 24 leads of float64, and the point: at least 6,720 bytes
     assert timing_[FC]["mb_per_msg"] > 6720e-6
     assert summary["bag_mb"] > 0 and summary["step_s"] == 3600
