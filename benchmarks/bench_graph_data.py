@@ -18,7 +18,8 @@ site's control step (the wall time a real site allows). The community's own reco
 each plan came in time for its hour: the hours its timeseries marks as a fallback
 (``ems_core.status``) are the ones a plan missed. (The probe's order of two writers' messages is
 not the community's, so "before observation k + 1" is not judged at the probe.) Then the
-bag's MB per simulated hour and that times 8,760 (a year, extrapolated), and the peak memory:
+bag's MB per observed step (the first, uncontrolled hour has no forecast: it leans high) and
+that times 8,760 (a year, extrapolated), and the peak memory:
 the largest sum over the tree (shared pages counted once per process, so an upper bound) and the
 largest single process. --json keeps every number with the arguments.
 """
