@@ -4,7 +4,7 @@ import numpy as np
 import pandas as pd
 
 from ems_bringup.cli import main
-from ems_bringup.report import plot_calibration, plot_net_load_comparison
+from ems_bringup.report import plot_calibration, plot_net_load_comparison, plot_revisions
 
 
 def _timeseries(hours=400, buildings=2, seed=0):
@@ -50,3 +50,17 @@ def test_calibration_figure_only_for_scenarios(tmp_path):
     }
     assert plot_calibration(tmp_path / "s.png", scen) is True
     assert (tmp_path / "s.png").stat().st_size > 10_000
+
+
+def test_a_run_shorter_than_the_horizon_gets_a_revision_figure_without_a_warning(tmp_path):
+    import warnings
+
+    steps = np.arange(100, 104)
+    ts = pd.DataFrame(
+        {"step": np.repeat(steps, 2), "net_consumption_no_battery_kwh": np.ones(2 * len(steps))}
+    )
+    points = {int(k): np.ones((2, 24)) for k in steps[1:]}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        plot_revisions(tmp_path / "revisions.png", ts, points)
+    assert (tmp_path / "revisions.png").stat().st_size > 5_000

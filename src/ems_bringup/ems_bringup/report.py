@@ -180,7 +180,16 @@ def plot_revisions(path, ts, points: dict, targets: list[int] | None = None) -> 
         xlabel="lead (hours ahead)",
         ylabel="district uncontrollable net load, kWh",
     )
-    ax.legend()
+    if targets:
+        ax.legend()
+    else:  # a run shorter than the horizon has no hour that was forecast at every lead
+        ax.text(
+            0.5,
+            0.5,
+            f"no target hour: fewer than {n_leads} hours of forecasts",
+            transform=ax.transAxes,
+            ha="center",
+        )
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
