@@ -17,7 +17,9 @@ the forecast and the plan of origin k, as the probe sees them, and how many came
 site's control step (the wall time a real site allows). The community's own record says whether
 each plan came in time for its hour: the hours its timeseries marks as a fallback
 (``ems_core.status``) are the ones a plan missed. (The probe's order of two writers' messages is
-not the community's, so "before observation k + 1" is not judged at the probe.) Then the
+not the community's, so "before observation k + 1" is not judged at the probe; and a writer can
+see the probe matched before the probe sees the writer, so the probe may miss the very first
+message.) Then the
 bag's MB per observed step (the first, uncontrolled hour has no forecast: it leans high) and
 that times 8,760 (a year, extrapolated), and the peak memory:
 the largest sum over the tree (shared pages counted once per process, so an upper bound) and the

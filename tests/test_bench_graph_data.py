@@ -54,12 +54,14 @@ def test_bench_graph_data_measures_a_short_graph_run(tmp_path, small_model):
     assert "GB per 8,760 steps (extrapolated)" in run.stdout
     summary = json.loads(out_json.read_text())
     timing_ = summary["timing"]
-    # 4 hours: the first uncontrolled, then 3 observations, forecasts and plans; the probe is one
-    # of the readers the first hour waits for (--extra-readers), so it misses none of them
-    assert timing_[OBS]["count"] == 3
+    # 4 hours: the first uncontrolled, then 3 observations, forecasts and plans. The probe is one
+    # of the readers the first hour waits for (--extra-readers), but the writer can see it matched
+    # before it sees the writer, so the very first message may pass it by: the community's record
+    # is the count that must be whole.
+    assert 2 <= timing_[OBS]["count"] <= 3
     for name in (FC, PLAN):
         row = timing_[name]
-        assert row["count"] == row["matched"] == 3
+        assert 2 <= row["matched"] <= row["count"] <= 3
         assert row["within_step"] == row["matched"]
     assert summary["community"] == dict(step_minutes=60, steps=4, on_plan=3, fallback=0)
     # 5 scenarios x 7 buildings x 24 leads of float64, and the point: at least 6,720 bytes

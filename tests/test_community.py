@@ -108,3 +108,31 @@ def test_the_control_loop_waits_on_the_runs_schedule_and_not_for_plans_that_cann
     assert loop.apply(1049, "rejected plan: building_ids: x").endswith(
         "(rejected plan: building_ids: x)"
     )
+
+
+def test_a_resumed_community_waits_past_a_stale_plan_until_it_applies_a_fresh_one():
+    """The latched plan can reach a restarted community after older plans of the optimiser's
+    history: holding only a plan whose commitment ended, a hour inside the run's commitment waits
+    for the fresh one; once a plan was applied, hours wait as in any run."""
+    from ems_core.schedule import ReplanSchedule
+    from ems_sim.community import Community
+    from ems_sim.dataset import load_phase
+    from ems_sim.loop import ControlLoop
+
+    com = Community(load_phase("3", ["11", "12"]), 1043, 30)
+    loop = ControlLoop(com, ReplanSchedule.for_run(1000, 3), 0.5, resumed=True)
+    ids = com.data.building_ids
+    assert [k for k in range(1043, 1048) if loop.needs_plan(k)] == [1043, 1046]
+    assert loop.take_plan(1031, 3, 24, "optimal", ids, [0.1] * 48) == "optimal"
+    assert loop.awaits(1044, False)  # 1031's commitment ended at 1033: stale
+    assert loop.take_plan(1043, 3, 24, "optimal", ids, [0.2] * 48) == "optimal"
+    assert not loop.awaits(1044, False)  # 1043 commits 1043-1045
+    assert loop.apply(1043, None).startswith("fallback: resumed")
+    assert loop.apply(1044, None) == "plan"
+    assert loop.awaits(1046, False)  # a re-plan hour waits for its plan, as in any run
+    assert loop.take_plan(1046, 1, 24, "optimal", ids, [0.3] * 48) == "optimal"
+    assert not loop.awaits(1048, False)  # 1046's commitment ends at 1046, but caught up
+    not_resumed = ControlLoop(
+        Community(load_phase("3", ["11", "12"]), 1043, 30), ReplanSchedule.for_run(1000, 3), 0.5
+    )
+    assert not not_resumed.awaits(1044, False)

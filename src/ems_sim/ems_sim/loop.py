@@ -32,6 +32,7 @@ class ControlLoop:
         self.schedule = schedule
         self.plan_timeout_s = float(plan_timeout_s)
         self.resumed = resumed
+        self.caught_up = not resumed  # a resumed community has applied a plan since the restart
         self.book = PlanBook(community.n_buildings)
         self.status = [""] * community.hours
 
@@ -54,13 +55,19 @@ class ControlLoop:
         """
         if self.needs_plan(step):
             return not replied and self.waits_for_plan(step)
-        return self.waits_for_held_plan()
+        return self.waits_for_held_plan(step)
 
-    def waits_for_held_plan(self) -> bool:
-        """A resumed community holds no plan until the latched one arrives: until then every hour,
-        not only a re-plan hour, waits for it (else it would apply 0 kWh inside a commitment).
+    def waits_for_held_plan(self, step: int) -> bool:
+        """A resumed community, until it first applies a plan, waits at every hour (not only a
+        re-plan hour) while it holds no plan or only a stale one, whose commitment ended before
+        ``step``: the latched plan is on its way, and older plans of the optimiser's history may
+        reach it first. Without the wait it would apply 0 kWh, or a stale plan, inside a
+        commitment.
         """
-        return self.resumed and self.book.latest is None
+        if self.caught_up:
+            return False
+        held = self.book.latest
+        return held is None or held.origin_step + held.commit_steps <= step
 
     def take_plan(
         self,
@@ -105,6 +112,7 @@ class ControlLoop:
                 step, self.needs_plan(step), reply, self.plan_timeout_s
             )
         com.apply(step, energy)
+        self.caught_up = self.caught_up or why == Applied.PLAN.text()
         self.status[step - com.start] = why
         return why
 
