@@ -20,7 +20,7 @@ each plan came in time for its hour: the hours its timeseries marks as a fallbac
 not the community's, so "before observation k + 1" is not judged at the probe; and a writer can
 see the probe matched before the probe sees the writer, so the probe may miss the very first
 message.) Then the
-bag's MB per observed step (the first, uncontrolled hour has no forecast: it leans high) and
+bag's MB per controlled step (the first, uncontrolled hour has no forecast: it leans high) and
 that times 8,760 (a year, extrapolated), and the peak memory:
 the largest sum over the tree (shared pages counted once per process, so an upper bound) and the
 largest single process. --json keeps every number with the arguments.
@@ -248,17 +248,17 @@ def main(argv=None) -> int:
     record = community_record(args.out / "timeseries.csv")
     step_s = 60.0 * record["step_minutes"]
     t = timing(probe.arrivals, step_s)
-    hours = len({s for s, _, _ in probe.arrivals[next(iter(probe.arrivals))]})
+    controlled = record["on_plan"] + record["fallback"]  # the community's count, not the probe's
     mb = bag_mb(args.out)
     summary = dict(
         args=vars(args) | {"out": str(args.out), "json": str(args.json) if args.json else None},
         wall_s=wall,
-        steps=hours,
+        steps=controlled,
         step_s=step_s,
         timing=t,
         community=record,
         bag_mb=mb,
-        bag_mb_per_step=mb / max(hours, 1),
+        bag_mb_per_step=mb / max(controlled, 1),
         peak_tree_rss_mb=sampler.peak_sum,
         peak_tree_processes=sampler.peak_processes,
         peak_process_rss_mb=sampler.peak_one,

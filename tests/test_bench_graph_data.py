@@ -64,6 +64,7 @@ def test_bench_graph_data_measures_a_short_graph_run(tmp_path, small_model):
         assert 2 <= row["matched"] <= row["count"] <= 3
         assert row["within_step"] == row["matched"]
     assert summary["community"] == dict(step_minutes=60, steps=4, on_plan=3, fallback=0)
+    assert summary["steps"] == 3  # the bag is per controlled hour, whatever the probe heard
     # 5 scenarios x 7 buildings x 24 leads of float64, and the point: at least 6,720 bytes
     assert timing_[FC]["mb_per_msg"] > 6720e-6
     assert summary["bag_mb"] > 0 and summary["step_s"] == 3600
