@@ -469,6 +469,7 @@ def test_channels_and_metadata_carry_the_type_hash(tmp_path, monkeypatch):
     classes = {
         "/clock": Clock,
         "/ems/observation": CommunityObservation,
+        "/ems/measurement": CommunityObservation,
         "/ems/forecast": ScenarioForecast,
         "/ems/plan": BatteryPlan,
         "/ems/metrics": MetricsReport,

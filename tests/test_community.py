@@ -48,6 +48,24 @@ def test_first_hour_applies_nothing_and_record_is_consistent(phase3):
     np.testing.assert_allclose(obs.soc_kwh, ts.groupby("building_id").soc_kwh.last().to_numpy())
 
 
+def test_the_measured_inputs_are_known_a_step_ahead_and_are_the_observations(phase3):
+    """What the node announces a step ahead (load, solar, weather of hour k) is what observation
+    k + 1 then carries, whatever the batteries did in between; outside the run it is refused."""
+    com = Community(phase3.select(["Building_11", "Building_12"]), start=10, hours=5)
+    com.apply(10, np.zeros(2))
+    for k in range(11, 15):
+        ahead = com.measured(k + 1)  # before hour k's energy is applied
+        com.apply(k, np.array([2.0, -1.0]))
+        obs = com.observation(k + 1)
+        for announced, observed in zip(
+            ahead, (obs.non_shiftable_load_kwh, obs.solar_generation_kwh, obs.exogenous_values)
+        ):
+            np.testing.assert_array_equal(announced, observed)
+    for step in (10, 16):
+        with pytest.raises(ValueError, match="step"):
+            com.measured(step)
+
+
 def test_apply_rejects_bad_requests(phase3):
     com = Community(phase3, hours=3)
     with pytest.raises(ValueError, match="request_kwh"):

@@ -83,7 +83,9 @@ def test_every_topic_has_one_qos_and_only_latched_ones_a_latest_reader():
         assert qos.reliability == ReliabilityPolicy.RELIABLE
         assert (qos.durability == DurabilityPolicy.TRANSIENT_LOCAL) == t.latched
         if t.latched:
-            assert t.latest_qos().depth == 1 and t.latest_qos().durability == qos.durability
+            # the forecast may come a step early (the lookahead): its acting reader keeps two
+            assert t.latest_qos().depth == (2 if t is FORECAST else 1)
+            assert t.latest_qos().durability == qos.durability
         else:
             with pytest.raises(ValueError, match=t.name):
                 t.latest_qos()

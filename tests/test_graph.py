@@ -205,3 +205,37 @@ def test_bad_plans_are_rejected_and_the_run_goes_on(tmp_path, monkeypatch):
     with Reader(bag) as reader:
         topics = [c.topic for c, _, _ in reader.messages()]
     assert topics.count("/ems/observation") == 6 and topics.count("/ems/plan") == 5
+
+
+@pytest.mark.parametrize("lookahead", [True, False])
+def test_the_lookahead_forecasts_the_next_hour_while_this_one_waits(
+    tmp_path, small_model, lookahead
+):
+    """With lookahead the community announces hour k's measured inputs while it still waits on
+    hour k's plan, and the forecaster issues forecast k + 1 from them: paced hours (--rate) leave
+    time for it, so the bag logs it in hour k. Without, it comes only after observation k + 1.
+    The plans are the same either way; the announcements are not recorded."""
+    from ems_sim.bag import ems_typestore, read_bag
+
+    out = tmp_path / "run"
+    hours, start = 10, 3000
+    ems(
+        "run", "--mode", "graph", "--out", str(out), "--quiet", "--rate", "8",
+        "--set", f"start_step={start}", "--set", f"hours={hours}",
+        "--set", f"model_path={small_model}", "--set", f"lookahead={str(lookahead).lower()}",
+    )  # fmt: skip
+    store = ems_typestore()
+    hour_of = {}
+    for m in read_bag(out / "bag", ["/ems/forecast"]):
+        origin = int(store.deserialize_cdr(m.data, m.msgtype).origin_step)
+        hour_of[origin] = m.log_time_ns // 3_600_000_000_000
+    assert sorted(hour_of) == list(range(start + 1, start + hours))
+    early = [k for k, h in hour_of.items() if h == k - 1]
+    if lookahead:  # the first forecast has no announcement before it
+        assert early == list(range(start + 2, start + hours)), hour_of
+    else:
+        assert early == [] and all(h == k for k, h in hour_of.items()), hour_of
+    counts = json.loads((out / "kpis.json").read_text())["timings"]["bag_messages"]
+    assert "/ems/measurement" not in counts
+    ts = pd.read_csv(out / "timeseries.csv")
+    assert (ts.plan_status.iloc[7:] == "plan").all(), ts.plan_status.value_counts()

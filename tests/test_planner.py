@@ -241,3 +241,18 @@ def test_adaptive_commitment_keeps_the_plan_while_the_forecast_holds_still():
     assert issue(14, bump=1.0).solver != "committed"  # revised by 2 kWh > theta: re-solve
     with pytest.raises(ValueError, match="adaptive_revision_kwh"):
         Planner(FhcProblem(B, H, 1, 0.5), ReplanSchedule(10, 2), adaptive_revision_kwh=0.5)
+
+
+def test_a_forecast_a_step_early_leaves_the_hour_before_it_its_own():
+    """With the community's lookahead, forecast k + 1 can reach the planner before hour k is
+    planned (even before its state): hour k still plans with forecast k, never with k + 1."""
+    planner = Planner(FhcProblem(B, H, 1, 0.5), ReplanSchedule(10, 1))
+    assert planner.on_forecast(forecast(10, v_f=1, value=1.0)) is None
+    assert planner.on_forecast(forecast(11, v_f=1, value=2.0)) is None  # before state 10
+    plan = planner.on_state(PlanningState.from_observation(state(10)))
+    assert plan.ok and plan.origin_step == 10 and plan.forecast_origin_step == 10
+    plan = planner.on_state(PlanningState.from_observation(state(11)))
+    assert plan.ok and plan.forecast_origin_step == 11
+    assert planner.on_forecast(forecast(12, v_f=1)) is None
+    assert [f.origin_step for f in planner.forecasts] == [12]  # the planned ones are let go
+    assert planner.on_state(PlanningState.from_observation(state(12))).forecast_origin_step == 12

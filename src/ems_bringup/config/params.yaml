@@ -18,6 +18,8 @@
     seed: 0
     # start a new bag file past this size; 0: one file [MB] (>= 0)
     bag_split_mb: 0.0
+    # graph mode: the simulated community announces each step's measured load, solar and weather a step ahead, so the next forecast is made while the optimiser solves
+    lookahead: true
     # forecast revision period [steps] (>= 1)
     v_f: 1
     # what the forecaster issues (one of point, scenarios, perfect, replay)

@@ -8,8 +8,9 @@ namespace /site_a talks on /site_a/ems/plan and two sites share one DDS domain w
 QoS: reliable, keep-last ``depth`` (100) for every writer and for readers that need every message
 (the metrics node, bag recorders), so a reader that lags the lock-step loses nothing. The forecast
 and the plan are also *latest values*: their writers are transient-local, and the readers that act
-on them (the optimiser, the community, the gateway) subscribe with ``latest_qos()``, depth 1, so a
-node that (re)joins gets the current one at once and never a backlog of stale ones.
+on them (the optimiser, the community, the gateway) subscribe with ``latest_qos()``, depth 1 (2
+for the forecast, which may come a step early), so a node that (re)joins gets the current one at
+once and never a backlog of stale ones.
 
 Scenario fans travel with ``SCENARIO_BITS`` significant bits (`fan_precision`): the forecaster
 rounds every scenario value once, when it issues a fan of N > 1, so the live graph, the in-process
@@ -35,6 +36,7 @@ class Topic:
     msg_type: str  # "ems_msgs/msg/BatteryPlan"
     latched: bool  # transient-local: a (re)joining reader gets the newest at once
     depth: int = 100
+    latest_depth: int = 1  # what a reader of the newest value only keeps (``latest_qos``)
 
     @property
     def relative(self) -> str:
@@ -53,11 +55,11 @@ class Topic:
         )
 
     def latest_qos(self):
-        """The QoS of a reader that acts on the newest value only (depth 1)."""
+        """The QoS of a reader that acts on the newest value only (depth ``latest_depth``)."""
         if not self.latched:
             raise ValueError(f"{self.name}: a stream, not a latest value")
         qos = self.qos()
-        qos.depth = 1
+        qos.depth = self.latest_depth
         return qos
 
     def msg_class(self):
@@ -70,7 +72,14 @@ class Topic:
 
 CLOCK = Topic("/clock", "rosgraph_msgs/msg/Clock", False, 10)
 OBSERVATION = Topic("/ems/observation", "ems_msgs/msg/CommunityObservation", False)
-FORECAST = Topic("/ems/forecast", "ems_msgs/msg/ScenarioForecast", True)
+# A simulating community's announcement of an observation's measured inputs (load, solar,
+# weather), one step ahead of the observation itself (docs/design.md section 4): a
+# CommunityObservation with only step, stamp, building_ids and those fields filled. Not recorded:
+# the observation that follows carries the same values.
+MEASUREMENT = Topic("/ems/measurement", "ems_msgs/msg/CommunityObservation", False)
+# With the announcement, forecast k + 1 can reach the optimiser before it has planned hour k:
+# its acting reader keeps two, so that forecast k is not overwritten unread.
+FORECAST = Topic("/ems/forecast", "ems_msgs/msg/ScenarioForecast", True, latest_depth=2)
 PLAN = Topic("/ems/plan", "ems_msgs/msg/BatteryPlan", True)
 METRICS = Topic("/ems/metrics", "ems_msgs/msg/MetricsReport", False)
 GATEWAY_EVENT = Topic("/ems/gateway/event", "ems_msgs/msg/GatewayEvent", False)
@@ -119,7 +128,9 @@ def float64_field(values) -> array.array:
     return field
 
 
-TOPICS = {t.name: t for t in (CLOCK, OBSERVATION, FORECAST, PLAN, METRICS, GATEWAY_EVENT)}
+TOPICS = {
+    t.name: t for t in (CLOCK, OBSERVATION, MEASUREMENT, FORECAST, PLAN, METRICS, GATEWAY_EVENT)
+}
 SIM_TOPICS = (CLOCK.name, OBSERVATION.name, FORECAST.name, PLAN.name, METRICS.name)
 
 

@@ -68,6 +68,11 @@ class RunSettings:
     bag_split_mb: float = setting(
         0.0, "start a new bag file past this size; 0: one file", "MB", 0.0
     )
+    lookahead: bool = setting(
+        True,
+        "graph mode: the simulated community announces each step's measured load, solar and "
+        "weather a step ahead, so the next forecast is made while the optimiser solves",
+    )
 
 
 @dataclasses.dataclass(frozen=True)

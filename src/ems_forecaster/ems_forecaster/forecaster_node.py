@@ -6,10 +6,18 @@ import numpy as np
 from rclpy.node import Node
 
 from ems_core import settings
-from ems_core.contract import FORECAST, OBSERVATION, float64_field, publisher, subscription
+from ems_core.contract import (
+    FORECAST,
+    MEASUREMENT,
+    OBSERVATION,
+    float64_field,
+    publisher,
+    subscription,
+)
 from ems_core.node import spin
 from ems_msgs.msg import CommunityObservation, ScenarioForecast
 
+from .ahead import StepGate
 from .factory import make_forecast_service
 
 
@@ -30,7 +38,12 @@ def forecast_msg(fc, building_ids, stamp) -> ScenarioForecast:
 
 
 class ForecasterNode(Node):
-    """The forecast service as a ROS node: observations in, forecasts out when it revises."""
+    """The forecast service as a ROS node: observations in, forecasts out when it revises.
+
+    It also reads the community's announcements of the next observation's measured inputs, and
+    takes each step from whichever copy comes first (``StepGate``): with them, forecast k + 1 is
+    made while the optimiser still solves hour k.
+    """
 
     def __init__(self, **node_options):
         super().__init__("forecaster", **node_options)
@@ -54,17 +67,24 @@ class ForecasterNode(Node):
             on_reload=self.on_reload,
         )
         self.building_ids = None
+        self.gate = StepGate()
         self.pub = publisher(self, FORECAST.name)
-        subscription(self, OBSERVATION.name, self.on_observation)
+        subscription(self, OBSERVATION.name, lambda m: self.on_inputs(m, announced=False))
+        subscription(self, MEASUREMENT.name, lambda m: self.on_inputs(m, announced=True))
 
     def on_reload(self, ok: bool, message: str) -> None:
         """The model file changed: reloaded (info), or refused and the old model kept (error)."""
         (self.get_logger().info if ok else self.get_logger().error)(f"model: {message}")
 
-    def on_observation(self, msg: CommunityObservation) -> None:
-        """Observation callback: feed the service, publish what it issues; log a rejected one."""
+    def on_inputs(self, msg: CommunityObservation, announced: bool) -> None:
+        """An observation or an announcement: forecast from each step the gate lets through."""
         if msg.done:
             return
+        for taken in self.gate.offer(msg.step, msg, announced):
+            self.on_observation(taken)
+
+    def on_observation(self, msg: CommunityObservation) -> None:
+        """Feed a step's inputs to the service, publish what it issues; log a rejected one."""
         try:
             fc = self.service.on_observation(
                 msg.step,

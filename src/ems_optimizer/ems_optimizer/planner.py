@@ -245,8 +245,12 @@ class Planner:
                 f"horizon {self.horizon} "
                 f"for revision period {forecast.next_origin_step - forecast.origin_step}"
             )
+        # Keep what an hour not yet planned may still need: a forecast can come a step early
+        # (the community's lookahead), before the hour its predecessor covers is planned.
+        last = self.last_planned_step
+        unplanned = self.schedule.first_step if last is None else last + 1
         self.forecasts = [
-            f for f in self.forecasts if f.next_origin_step > forecast.origin_step
+            f for f in self.forecasts if f.next_origin_step > min(forecast.origin_step, unplanned)
         ] + [forecast]
         return self._try_plan()
 

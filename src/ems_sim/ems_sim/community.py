@@ -124,19 +124,30 @@ class Community:
         """Hours step .. step+Hp-1 of a yearly series, wrapping past the end of the data."""
         return series[np.arange(step, step + self.price_horizon) % series.shape[0]]
 
-    def observation(self, step: int) -> Observation:
-        """What the community reports at the start of hour ``step``: hour step-1 and prices on."""
+    def measured(self, step: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The measured inputs the observation of hour ``step`` carries, which no battery moves:
+        hour step-1's load, solar generation and exogenous row (copies). A simulation knows them
+        before it has applied hour step-2's energy; the node announces them a step ahead.
+        """
         if not self.start < step <= self.end:
             raise ValueError(f"step: {step} outside {self.start + 1}..{self.end}")
+        d = self.data
+        return (
+            d.non_shiftable_load_kwh[step - 1].copy(),
+            d.solar_generation_kwh[step - 1].copy(),
+            d.exogenous[step - 1].copy(),
+        )
+
+    def observation(self, step: int) -> Observation:
+        """What the community reports at the start of hour ``step``: hour step-1 and prices on."""
+        load, solar, exogenous = self.measured(step)
         i = step - 1 - self.start
         d = self.data
-        load = d.non_shiftable_load_kwh[step - 1]
-        solar = d.solar_generation_kwh[step - 1]
         return Observation(
             step=step,
             building_ids=d.building_ids,
-            non_shiftable_load_kwh=load.copy(),
-            solar_generation_kwh=solar.copy(),
+            non_shiftable_load_kwh=load,
+            solar_generation_kwh=solar,
             battery_energy_kwh=self.applied[i].copy(),
             net_consumption_kwh=load - solar + self.applied[i],
             soc_kwh=np.array([b.soc_kwh for b in self.batteries]),
@@ -148,7 +159,7 @@ class Community:
             previous_price_per_kwh=float(d.price_per_kwh[step - 1]),
             previous_carbon_kg_per_kwh=float(d.carbon_kg_per_kwh[step - 1]),
             exogenous_names=EXOGENOUS_COLUMNS,
-            exogenous_values=d.exogenous[step - 1].copy(),
+            exogenous_values=exogenous,
             done=step == self.end,
         )
 

@@ -2,7 +2,9 @@
 
 Lock-step (docs/design.md section 4): at each re-plan hour it waits for the plan with that origin
 (up to ``plan_timeout_s`` of wall time), then applies the plan book's energy, falling back to the
-previous plan or 0 kWh and recording why. Every /ems topic and /clock goes to an MCAP bag.
+previous plan or 0 kWh and recording why. Every /ems topic and /clock goes to an MCAP bag, but the
+announcement of the next observation's measured inputs (``lookahead``), which that observation
+repeats.
 ``rate`` > 0 holds each hour to at least 1/rate s (to watch a run live); ``data_bag`` simulates a
 recorded run's hours instead of a CityLearn phase (ems replay).
 """
@@ -21,6 +23,7 @@ from ems_core.contract import (
     CLOCK,
     FORECAST,
     MEASURED_FIELDS,
+    MEASUREMENT,
     METRICS,
     OBSERVATION,
     PLAN,
@@ -65,6 +68,20 @@ def observation_msg(obs, stamp_ns: int) -> CommunityObservation:
     return m
 
 
+def measurement_msg(step: int, building_ids, measured, exogenous_names, stamp_ns: int):
+    """The announcement of observation ``step``'s measured inputs (``Community.measured``)."""
+    m = CommunityObservation()
+    m.stamp.sec, m.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
+    m.step = step
+    m.building_ids = list(building_ids)
+    load, solar, exogenous = measured
+    m.non_shiftable_load_kwh = float64_field(load)
+    m.solar_generation_kwh = float64_field(solar)
+    m.exogenous_names = list(exogenous_names)
+    m.exogenous_values = float64_field(exogenous)
+    return m
+
+
 class CommunityNode(Node, LockStep):
     """ROS node that runs the community hour by hour, owns the clock and records the bag."""
 
@@ -80,6 +97,7 @@ class CommunityNode(Node, LockStep):
                 "horizon",
                 "plan_timeout_s",
                 "bag_split_mb",
+                "lookahead",
             ),
         )
         p = self.declare_parameters(
@@ -131,6 +149,9 @@ class CommunityNode(Node, LockStep):
 
         self.clock_pub = publisher(self, CLOCK.name)
         self.obs_pub = self.counted_publisher(OBSERVATION.name)
+        self.measurement_pub = (
+            publisher(self, MEASUREMENT.name) if self.params["lookahead"] else None
+        )
         custom = {
             f"ems.{k}": self.params[k]
             for k in ("site", "phase", "buildings", "v_o", "horizon", "data_bag")
@@ -193,7 +214,9 @@ class CommunityNode(Node, LockStep):
 
     # -- the lock-step loop (main thread) ------------------------------------------------------
     def publish_hour(self, step: int) -> None:
-        """Publish /clock and the observation of hour ``step``, and record both."""
+        """Publish /clock and the observation of hour ``step``, and record both; with
+        ``lookahead``, announce the next observation's measured inputs (not recorded).
+        """
         self.now_ns = step * HOUR_NS
         clock = Clock()
         clock.clock.sec, clock.clock.nanosec = divmod(self.now_ns, 1_000_000_000)
@@ -201,6 +224,17 @@ class CommunityNode(Node, LockStep):
         obs = observation_msg(self.community.observation(step), self.now_ns)
         obs.plan_status = self.loop.status_of(step - 1)
         self.obs_pub.publish(obs)
+        ahead = step + 1
+        if self.measurement_pub and ahead < self.community.end:  # the last one is not forecast
+            self.measurement_pub.publish(
+                measurement_msg(
+                    ahead,
+                    obs.building_ids,
+                    self.community.measured(ahead),
+                    obs.exogenous_names,
+                    ahead * HOUR_NS,
+                )
+            )
         if self.recorder:
             self.recorder.write("/clock", self.now_ns, serialize_message(clock))
             self.recorder.write("/ems/observation", self.now_ns, serialize_message(obs))
