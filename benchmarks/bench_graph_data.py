@@ -14,7 +14,9 @@ memory of the run's process tree every 0.5 s.
 
 Prints, per topic: messages, MB per message, and for each step k the delay from observation k to
 the forecast and the plan of origin k, as the probe sees them, and how many came within the
-site's control step (the wall time a real site allows). The community's own record says whether
+site's control step (the wall time a real site allows). With the lookahead (the default) forecast
+k is made from the announcement the community publishes right after observation k - 1, so its
+delay can be negative: it came before observation k. The community's own record says whether
 each plan came in time for its hour: the hours its timeseries marks as a fallback
 (``ems_core.status``) are the ones a plan missed. (The probe's order of two writers' messages is
 not the community's, so "before observation k + 1" is not judged at the probe; and a writer can

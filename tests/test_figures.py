@@ -64,3 +64,30 @@ def test_a_run_shorter_than_the_horizon_gets_a_revision_figure_without_a_warning
         warnings.simplefilter("error")
         plot_revisions(tmp_path / "revisions.png", ts, points)
     assert (tmp_path / "revisions.png").stat().st_size > 5_000
+
+
+def test_a_large_district_gets_a_readable_report_without_a_warning(tmp_path):
+    """Hundreds of buildings: the SOC panel shows their median and spread, not a line and a
+    legend entry each (which collapsed the figure's layout)."""
+    import warnings
+
+    import matplotlib.pyplot as plt
+
+    from ems_bringup import report
+
+    ts = _timeseries(hours=200, buildings=300)
+    ts["soc_kwh"] = np.random.default_rng(3).uniform(0, 6.4, len(ts))
+    result = {"kpis": {"cost": 0.9, "score": 0.9}, "forecast": {"effective": {"mae": 0.5}}}
+    figures = []
+    original = plt.close
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        try:
+            plt.close = lambda fig=None: figures.append(fig)  # keep the figure to look at it
+            report.plot_report(tmp_path / "report.png", ts, result)
+        finally:
+            plt.close = original
+    soc_axis = figures[0].axes[1]
+    assert "300 buildings" in soc_axis.get_title()
+    assert len(soc_axis.get_legend().get_texts()) == 2
+    assert (tmp_path / "report.png").stat().st_size > 10_000

@@ -256,3 +256,13 @@ def test_a_forecast_a_step_early_leaves_the_hour_before_it_its_own():
     assert planner.on_forecast(forecast(12, v_f=1)) is None
     assert [f.origin_step for f in planner.forecasts] == [12]  # the planned ones are let go
     assert planner.on_state(PlanningState.from_observation(state(12))).forecast_origin_step == 12
+
+
+def test_hours_that_are_never_planned_do_not_pile_up_forecasts():
+    """Rejected observations plan nothing; the forecasts held stay the newest two at most."""
+    planner = Planner(FhcProblem(B, H, 1, 0.5), ReplanSchedule(10, 1))
+    for k in range(10, 60):
+        planner.on_forecast(forecast(k, v_f=1))
+    assert [f.origin_step for f in planner.forecasts] == [58, 59]
+    plan = planner.on_state(PlanningState.from_observation(state(59)))
+    assert plan.ok and plan.forecast_origin_step == 59

@@ -13,6 +13,7 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
 FAN_EVERY_H = 12  # the fan chart shows the forecasts issued every 12 h from the run's start
+SOC_LINES = 12  # up to this many buildings get a SOC line each; more, their median and spread
 
 
 def is_fan_origin(origin: int, start: int) -> bool:
@@ -101,10 +102,22 @@ def plot_report(
     ax = axes[0, 1]
     soc = ts.pivot(index="step", columns="building_id", values="soc_kwh")
     soc = soc.loc[week_start : week_start + per_week - 1]
-    for building in soc.columns:
-        ax.plot(x(soc.index.to_numpy()), soc[building].to_numpy(), lw=1, label=building)
-    ax.legend(fontsize=7, ncol=4, loc="upper right")
-    ax.set(title="State of charge per building (same week)", xlabel=unit, ylabel="kWh")
+    hours = x(soc.index.to_numpy())
+    if soc.shape[1] <= SOC_LINES:
+        for building in soc.columns:
+            ax.plot(hours, soc[building].to_numpy(), lw=1, label=building)
+        ax.legend(fontsize=7, ncol=4, loc="upper right")
+        ax.set(title="State of charge per building (same week)", xlabel=unit, ylabel="kWh")
+    else:  # a line and a legend entry per building would bury the axes
+        lo, mid, hi = np.quantile(soc.to_numpy(), [0.1, 0.5, 0.9], axis=1)
+        ax.fill_between(hours, lo, hi, color="C0", alpha=0.25, label="10–90 % of buildings")
+        ax.plot(hours, mid, color="C0", lw=1.2, label="median building")
+        ax.legend(fontsize=8, loc="upper right")
+        ax.set(
+            title=f"State of charge across {soc.shape[1]} buildings (same week)",
+            xlabel=unit,
+            ylabel="kWh",
+        )
 
     ax = axes[1, 0]
     actual = ts.groupby("step")["net_consumption_no_battery_kwh"].sum()

@@ -246,12 +246,13 @@ class Planner:
                 f"for revision period {forecast.next_origin_step - forecast.origin_step}"
             )
         # Keep what an hour not yet planned may still need: a forecast can come a step early
-        # (the community's lookahead), before the hour its predecessor covers is planned.
+        # (the community's lookahead), before the hour its predecessor covers is planned. Never
+        # more than that: forecast o is made only once the community has passed hour o - 2, so
+        # nothing before o - 1 can still be planned (and unplanned hours cannot pile them up).
         last = self.last_planned_step
         unplanned = self.schedule.first_step if last is None else last + 1
-        self.forecasts = [
-            f for f in self.forecasts if f.next_origin_step > min(forecast.origin_step, unplanned)
-        ] + [forecast]
+        cut = min(forecast.origin_step, max(unplanned, forecast.origin_step - 1))
+        self.forecasts = [f for f in self.forecasts if f.next_origin_step > cut] + [forecast]
         return self._try_plan()
 
     def on_state(self, state: PlanningState) -> PlanResult | None:

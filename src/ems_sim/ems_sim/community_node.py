@@ -150,7 +150,7 @@ class CommunityNode(Node, LockStep):
         self.clock_pub = publisher(self, CLOCK.name)
         self.obs_pub = self.counted_publisher(OBSERVATION.name)
         self.measurement_pub = (
-            publisher(self, MEASUREMENT.name) if self.params["lookahead"] else None
+            self.counted_publisher(MEASUREMENT.name) if self.params["lookahead"] else None
         )
         custom = {
             f"ems.{k}": self.params[k]
@@ -247,6 +247,13 @@ class CommunityNode(Node, LockStep):
         )
         if got < want:
             self.get_logger().warning(f"starting with {got} of {want} observation subscribers")
+        if self.measurement_pub:  # an announcement sent before its reader matched is lost
+            wait = min(float(self.params["discovery_timeout_s"]), 5.0)
+            self.wait_for(
+                lambda: self.matched.get(MEASUREMENT.name, 0)
+                >= self.count_subscribers(MEASUREMENT.relative),
+                wait,
+            )
         if self.recorder:  # the bag hears every publisher from the first hour on
             recorded = (PLAN.name, FORECAST.name, METRICS.name)
             # bounded: a publisher whose QoS cannot match would otherwise hold the start

@@ -51,9 +51,14 @@ class LockStep:
         knows of on its topic (or the timeout): a recorder that starts before then loses the
         first messages. The topics still short.
         """
+        from ems_core.contract import topic
 
-        def short():
-            return [n for n in names if self.matched.get("<" + n, 0) < self.count_publishers(n)]
+        def short():  # the graph's count under the relative name: the node's namespace's topic
+            return [
+                n
+                for n in names
+                if self.matched.get("<" + n, 0) < self.count_publishers(topic(n).relative)
+            ]
 
         self.wait_for(lambda: not short(), timeout_s)
         return short()
