@@ -25,6 +25,16 @@ def test_an_announcement_that_overtakes_its_predecessor_waits_for_it():
     assert gate.offer(3, "obs 3", announced=False) == ["obs 3", "ann 4"]
 
 
+def test_only_an_observation_behind_the_copy_in_flight_goes_backwards():
+    gate = StepGate()
+    assert not gate.behind(5)  # nothing taken yet
+    gate.offer(1, "obs 1", announced=False)
+    gate.offer(2, "ann 2", announced=True)
+    assert not gate.behind(1) and not gate.behind(2)  # late copies of steps taken, as expected
+    gate.offer(3, "ann 3", announced=True)
+    assert gate.behind(1) and not gate.behind(2)
+
+
 def test_an_observation_with_a_gap_is_taken_and_drops_a_stale_announcement():
     gate = StepGate()
     gate.offer(1, "obs 1", announced=False)

@@ -18,6 +18,12 @@ class StepGate:
         self.last: int | None = None  # the newest step taken
         self._held: tuple[int, object] | None = None  # an announcement ahead of its predecessor
 
+    def behind(self, step: int) -> bool:
+        """Whether an observation of ``step`` lags the steps taken by more than the copy still in
+        flight (the observation before an announcement taken): it goes backwards.
+        """
+        return self.last is not None and int(step) < self.last - 1
+
     def offer(self, step: int, item, announced: bool) -> list:
         """The items to process now, in order (none for a repeat or an early announcement)."""
         step = int(step)

@@ -80,10 +80,10 @@ class ForecasterNode(Node):
         """An observation or an announcement: forecast from each step the gate lets through."""
         if msg.done:
             return
-        last = self.gate.last
-        if not announced and last is not None and msg.step < last - 1:  # not a mere second copy
+        if not announced and self.gate.behind(msg.step):
             self.get_logger().error(
-                f"observation {msg.step} rejected: step is before the last one taken ({last})"
+                f"observation {msg.step} rejected: step is before the last one taken "
+                f"({self.gate.last})"
             )
         for taken in self.gate.offer(msg.step, msg, announced):
             self.on_observation(taken)

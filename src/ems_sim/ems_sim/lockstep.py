@@ -9,7 +9,7 @@ from __future__ import annotations
 import threading
 import time
 
-from ems_core.contract import publisher
+from ems_core.contract import publisher, topic
 
 
 class LockStep:
@@ -51,7 +51,6 @@ class LockStep:
         knows of on its topic (or the timeout): a recorder that starts before then loses the
         first messages. The topics still short.
         """
-        from ems_core.contract import topic
 
         def short():  # the graph's count under the relative name: the node's namespace's topic
             return [
