@@ -22,9 +22,11 @@ Each such function with N breakpoints is exactly the maximum of its N + 1 affine
 variable per scenario of the plain LP: the solver's KKT systems keep the size of one schedule
 whatever N is. Same LP, same optimum (tests/test_fhc.py checks it against the plain LP in HiGHS).
 
-Decision vector x = [c, d, soc, X, u_p, u_e, u_r] (each flattened row-major from these shapes):
+Decision vector x = [c, d, soc, X, x_net, u_p, u_e, u_r, u_k] (each flattened row-major):
   c, d, soc  (B, H)  charge / discharge (building side, kWh per hour), SOC at the end of hour t
   X          (H,)    sum_b (c - d)
+  x_net      (B, H)  c - d, its own variable: each carbon row then reads two numbers (x_net, u_e)
+                     instead of three, and those rows are most of the problem (faster solves)
   u_p        (H,)    epigraph of the cost function of hour t
   u_e        (B, H)  epigraph of the carbon function of building b in hour t
   u_r        (H,)    epigraph of the ramping function of hour t (only if lambda > 0)
@@ -175,26 +177,32 @@ class FhcProblem:
         def epigraph(u, n):
             return ca.vec(ca.repmat(u, 1, n).T)
 
-        x_sizes = [B * H] * 3 + [H, H, B * H] + ([H] if ramp else []) + ([N] if peak else [])
+        x_sizes = (
+            [B * H] * 3 + [H, B * H, H, B * H] + ([H] if ramp else []) + ([N] if peak else [])
+        )
         x = ca.MX.sym("x", sum(x_sizes))
         parts = ca.vertsplit(x, list(np.cumsum([0] + x_sizes)))
         c, d, soc = (mat(v, B, H) for v in parts[:3])
-        X, u_p, u_e = parts[3], parts[4], parts[5]
+        X, x_net, u_p, u_e = parts[3:7]
         eta = mat(par["eta"], B, H)
         soc_prev = ca.horzcat(par["soc0"], soc[:, :-1])
 
-        g_eq = [ca.vec((soc - soc_prev - eta * c + d / eta).T), ca.sum1(c - d).T - X]
+        g_eq = [
+            ca.vec((soc - soc_prev - eta * c + d / eta).T),
+            ca.sum1(c - d).T - X,
+            ca.vec((c - d).T) - x_net,
+        ]
         g_le = []  # each entry <= 0
         if power_curve:
             limit = col(par["power"]) * (CURVE_A - CURVE_B * soc_prev * col(par["inv_capacity"]))
             g_le += [ca.vec((c - limit).T), ca.vec((d - limit).T)]
         g_le += [
             pieces(X, "cost", N) - epigraph(u_p, N),
-            pieces(ca.vec((c - d).T), "carbon", N) - epigraph(u_e, N),
+            pieces(x_net, "carbon", N) - epigraph(u_e, N),
         ]
         f = self.epsilon * (ca.sumsqr(c) + ca.sumsqr(d)) + ca.sum1(u_p) + ca.sum1(u_e)
         if ramp:
-            u_r = parts[6]
+            u_r = parts[7]
             step = (
                 X - ca.vertcat(0, X[: H - 1]) if H > 1 else X
             )  # X[:-1] of a 1-vector is not empty
@@ -208,13 +216,13 @@ class FhcProblem:
         if self.terminal_value:
             f -= ca.dot(par["terminal"], soc[:, H - 1])
         g = ca.vertcat(*g_eq, *g_le)
-        n_eq = B * H + H
+        n_eq = 2 * B * H + H
         self._lbg = np.concatenate([np.zeros(n_eq), np.full(g.numel() - n_eq, -np.inf)])
         self._ubg = np.zeros(g.numel())
         self._nx = x.numel()
         self._x0 = np.zeros(self._nx)
         self._lbx = np.zeros(self._nx)
-        self._lbx[3 * B * H : 3 * B * H + H] = -np.inf  # X is free (within +-sum of power)
+        self._lbx[3 * B * H : 4 * B * H + H] = -np.inf  # X and x_net are free (within power)
 
         problem = {"x": x, "p": p, "f": f, "g": g}
         if solver == "ipopt":
