@@ -53,7 +53,7 @@ def module_at(revision: str, folder: pathlib.Path):
 
 
 def compare(reference, b: int, count: int, args) -> dict:
-    data = community_data(phase="3") if b == 7 else tile(community_data(phase="3"), b, args.seed)
+    data = tile(community_data(phase="3"), b, args.seed)  # up to 7: phase 3's own buildings
     n, h = args.scenarios, args.horizon
     insts = instances(data, n, h, count, args.seed)
     ours = FhcProblem(b, h, n, SWITCHING_WEIGHT, solver="piqp")

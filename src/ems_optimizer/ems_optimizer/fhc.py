@@ -187,10 +187,11 @@ class FhcProblem:
         eta = mat(par["eta"], B, H)
         soc_prev = ca.horzcat(par["soc0"], soc[:, :-1])
 
+        net = c - d
         g_eq = [
             ca.vec((soc - soc_prev - eta * c + d / eta).T),
-            ca.sum1(c - d).T - X,
-            ca.vec((c - d).T) - x_net,
+            ca.sum1(net).T - X,
+            ca.vec(net.T) - x_net,
         ]
         g_le = []  # each entry <= 0
         if power_curve:
