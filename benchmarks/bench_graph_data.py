@@ -91,6 +91,7 @@ class Probe:
     def __init__(self, env: dict):
         os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
         import rclpy
+        from rclpy.event_handler import SubscriptionEventCallbacks
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.serialization import deserialize_message
 
@@ -120,8 +121,23 @@ class Probe:
 
             return callback
 
-        for name in self.arrivals:
-            subscription(self.node, name, note(name), raw=True)
+        # The run's first hour waits for this probe as an observation reader. A 4-hour run can be
+        # over in a tenth of a second, so the probe reads observations only once its forecast and
+        # plan readers have matched their writers: before, it could hear no forecast or plan.
+        waiting = {FORECAST.name, PLAN.name}
+
+        def matched(name):
+            def callback(status) -> None:
+                if status.current_count >= 1 and name in waiting:
+                    waiting.discard(name)
+                    if not waiting:
+                        subscription(self.node, OBSERVATION.name, note(OBSERVATION.name), raw=True)
+
+            return callback
+
+        for name in waiting.copy():
+            events = SubscriptionEventCallbacks(matched=matched(name))
+            subscription(self.node, name, note(name), raw=True, event_callbacks=events)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         self.thread = threading.Thread(target=self.executor.spin, daemon=True)
