@@ -39,4 +39,8 @@ export AMENT_PREFIX_PATH="$VIRTUAL_ENV"
 cd ros2_ws
 COLCON_DEFAULTS_FILE="$PWD/colcon_defaults.yaml" colcon --log-base log build > build.log 2>&1 \
   || { tail -50 build.log; echo "setup: colcon build failed (ros2_ws/build.log)"; exit 1; }
+cd ..
+echo "setup: compiling the ipm solver (numba keeps it on disk)"
+# shellcheck disable=SC1091
+( source scripts/env.sh && python -c "from ems_optimizer import ipm; ipm.warm()" )
 echo "setup: ready (source scripts/env.sh to use the workspace)"

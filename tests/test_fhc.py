@@ -51,7 +51,7 @@ CASES = [
 
 
 @pytest.mark.parametrize("seed,lam,curve", CASES)
-@pytest.mark.parametrize("solver", ["ipopt", "piqp"])
+@pytest.mark.parametrize("solver", ["ipopt", "piqp", "ipm"])
 def test_matches_reference_lp(seed, lam, curve, solver):
     rng = np.random.default_rng(seed)
     B, H, N = int(rng.integers(1, 8)), int(rng.integers(1, 25)), int(rng.integers(1, 6))
@@ -90,7 +90,7 @@ def test_peak_term_matches_reference_lp(seed, solver):
 
 
 @pytest.mark.parametrize("seed", range(6))
-@pytest.mark.parametrize("solver", ["ipopt", "piqp"])
+@pytest.mark.parametrize("solver", ["ipopt", "piqp", "ipm"])
 def test_terminal_value_matches_reference_lp(seed, solver):
     rng = np.random.default_rng(200 + seed)
     B, H, N = int(rng.integers(1, 5)), int(rng.integers(1, 13)), int(rng.integers(1, 5))
@@ -155,7 +155,7 @@ def test_peak_term_without_references_changes_nothing():
         FhcProblem(2, 6, 3, peak_weight=-1.0)
 
 
-@pytest.mark.parametrize("solver", ["ipopt", "piqp"])
+@pytest.mark.parametrize("solver", ["ipopt", "piqp", "ipm"])
 def test_reuse_matches_fresh_build(solver):
     rng = np.random.default_rng(123)
     B, H, N = 3, 12, 2
@@ -199,6 +199,8 @@ def test_invalid_input_names_the_field(field, value, message):
 def test_invalid_constructor_arguments():
     with pytest.raises(ValueError, match="solver"):
         FhcProblem(2, solver="osqp")
+    with pytest.raises(ValueError, match="peak_weight: the ipm solver has no peak term"):
+        FhcProblem(2, solver="ipm", peak_weight=1.0)
     with pytest.raises(ValueError, match="switching_weight"):
         FhcProblem(2, switching_weight=-1.0)
 
@@ -238,7 +240,8 @@ def test_pwl_pieces_broadcast_over_functions():
 
 
 @pytest.mark.slow
-def test_full_scale_stochastic_instance_matches_reference_lp():
+@pytest.mark.parametrize("solver", ["piqp", "ipm"])
+def test_full_scale_stochastic_instance_matches_reference_lp(solver):
     """7 buildings x 75 scenarios x 24 h, the study's scale (HiGHS takes seconds on this one)."""
     rng = np.random.default_rng(75)
     B, H, N = 7, 24, 75
@@ -248,7 +251,7 @@ def test_full_scale_stochastic_instance_matches_reference_lp():
         1 + 0.4 * rng.standard_normal((N, B, H))
     )  # gaussian_proportional-like
     inst["weights"] = np.full(N, 1.0 / N)
-    sol = FhcProblem(B, H, N, switching_weight=0.5, solver="piqp").solve(**inst)
+    sol = FhcProblem(B, H, N, switching_weight=0.5, solver=solver).solve(**inst)
     assert sol.status == "optimal"
     ref = reference_lp(inst, 0.5)
     assert sol.objective == pytest.approx(ref, rel=1e-6)

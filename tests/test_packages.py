@@ -31,6 +31,7 @@ PYTHON = {  # import name -> rosdep key
     "distributed": "python3-dask",
     "lightgbm": "python3-lightgbm-pip",
     "casadi": "python3-casadi-pip",
+    "numba": "python3-numba",
     "mcap": "python3-mcap-pip",
     "rosbags": "python3-rosbags-pip",
     "pymodbus": "python3-pymodbus",

@@ -9,6 +9,7 @@
   <exec_depend>rclpy</exec_depend>
   <exec_depend>ems_msgs</exec_depend>
   <exec_depend>python3-casadi-pip</exec_depend>
+  <exec_depend>python3-numba</exec_depend>
   <exec_depend>ems_core</exec_depend>
   <exec_depend>ems_site</exec_depend>
   <exec_depend>ems_metrics</exec_depend>

@@ -48,7 +48,7 @@
     horizon: 24
     # ramping term in the objective (lambda 0.5, else 0)
     switching_costs: true
-    # CasADi solver plugin (one of piqp, ipopt)
+    # FHC solver: piqp or ipopt (CasADi), or ipm (structured interior point, for large districts; no peak term) (one of piqp, ipopt, ipm)
     solver: "piqp"
     # one-way efficiency the FHC plans with (sqrt 0.83: CityLearn's below 30 % of rated power); 0: the square root of the community's round trip (>= 0; <= 1)
     model_efficiency: 0.9110434

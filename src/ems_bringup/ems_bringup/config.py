@@ -116,6 +116,10 @@ def validate(cfg: dict) -> None:
             f"adaptive_max_v: expected 1 .. horizon ({cfg['horizon']}), got "
             f"{cfg['adaptive_max_v']}"
         )
+    if cfg["solver"] == "ipm" and cfg["peak_weight"] > 0:
+        raise ConfigError(
+            f"peak_weight: {cfg['peak_weight']} needs solver piqp or ipopt (ipm has no peak term)"
+        )
     if cfg["v_o"] > cfg["v_f"]:
         raise ConfigError(f"v_o: {cfg['v_o']} must be <= v_f ({cfg['v_f']})")
     if cfg["v_o"] > cfg["horizon"]:  # a plan commits to v_o of its H hours

@@ -14,7 +14,7 @@ import math
 
 FORECAST_MODES = ("point", "scenarios", "perfect", "replay")
 GENERATORS = ("gaussian_proportional", "residual_trajectories", "perfect")
-SOLVERS = ("piqp", "ipopt")
+SOLVERS = ("piqp", "ipopt", "ipm")
 
 
 def setting(
@@ -134,7 +134,12 @@ class PlanSettings:
     v_o: int = setting(1, "re-optimisation (commitment) period, <= v_f and <= horizon", "steps", 1)
     horizon: int = setting(24, "optimiser horizon H; 24h: in hours", "steps", 1)
     switching_costs: bool = setting(True, "ramping term in the objective (lambda 0.5, else 0)")
-    solver: str = setting("piqp", "CasADi solver plugin", choices=SOLVERS)
+    solver: str = setting(
+        "piqp",
+        "FHC solver: piqp or ipopt (CasADi), or ipm (structured interior point, for large "
+        "districts; no peak term)",
+        choices=SOLVERS,
+    )
     model_efficiency: float = setting(
         0.9110434,
         "one-way efficiency the FHC plans with (sqrt 0.83: "

@@ -47,10 +47,12 @@ from ems_core import settings
 from ems_core.status import SolveStatus
 
 # "piqp" (sparse proximal interior point, via casadi.qpsol) is exact and ~5-10x faster than
-# Ipopt here. Not offered: "osqp" (first order, not exact enough) and "highs", whose QP solver
+# Ipopt here. "ipm" (ipm.py) solves the same problem without CasADi, by an interior point
+# method that follows its structure: no build, and work per iteration linear in the district.
+# Not offered: "osqp" (first order, not exact enough) and "highs", whose QP solver
 # cycles on this problem, printing "dimension mismatch" forever (cf. ERGO-Code/HiGHS#1583).
 SOLVERS = settings.SOLVERS  # the names are the settings'
-_SUCCESS = {"ipopt": "Solve_Succeeded", "piqp": "solved"}  # each plugin's word for success
+_SUCCESS = {"ipopt": "Solve_Succeeded", "piqp": "solved", "ipm": "solved"}  # each one's word
 
 # CityLearn's capacity-power curve [[0, 1], [0.8, 1], [1, 0.2]]: above 80 % SOC the power limit
 # falls linearly to 20 % of nominal, i.e. limit / P = CURVE_A - CURVE_B * SOC / C (and <= 1).
@@ -131,6 +133,8 @@ class FhcProblem:
             raise ValueError(f"terminal_value: expected a value in [0, 1], got {terminal_value}")
         if not (np.isfinite(epsilon) and epsilon > 0):
             raise ValueError(f"epsilon: expected a finite value > 0, got {epsilon}")
+        if solver == "ipm" and peak_weight > 0:
+            raise ValueError("peak_weight: the ipm solver has no peak term (use piqp or ipopt)")
         B, H, N = n_buildings, horizon, n_scenarios
         self.n_buildings, self.horizon, self.n_scenarios = B, H, N
         self.switching_weight = float(switching_weight)
@@ -157,6 +161,9 @@ class FhcProblem:
             self._p_sizes.update(peak_icpt=N * H, peak_cost=N)
         if self.terminal_value:  # the value per kWh left in each battery at the end
             self._p_sizes.update(terminal=B)
+        if solver == "ipm":  # nothing to build
+            self._nx = 0
+            return
         # MX, not SX: building from an SX graph of every scalar grew about quadratically with the
         # district; MX gave the same plans bit for bit wherever compared (docs/results.md).
         p = ca.MX.sym("p", sum(self._p_sizes.values()))
@@ -329,6 +336,8 @@ class FhcProblem:
             values["terminal"] = terminal_values(
                 self.terminal_value, eta, weights, price, carbon, base_p, base_e
             )
+        if self.solver == "ipm":
+            return self._solve_ipm(values, capacity, forecast, weights, price, carbon, prev)
         p = np.concatenate([np.asarray(values[k], float).ravel() for k in self._p_sizes])
         ubx = np.full(self._nx, np.inf)
         ubx[: 2 * B * H] = np.tile(np.repeat(power, H), 2)
@@ -357,6 +366,42 @@ class FhcProblem:
         if self.terminal_value:
             objective -= float(values["terminal"] @ soc[:, -1])
         return FhcSolution(energy, soc, objective, status, solve_time, self.solver)
+
+    def _solve_ipm(self, values, capacity, forecast, weights, price, carbon, prev) -> FhcSolution:
+        from ems_optimizer import ipm  # numba compiles on first use; piqp users never pay
+
+        def with_floor(name):  # ipm wants piece 0, the (0, 0) that fhc states as u >= 0
+            slopes, icpts = values[name + "_slope"], values[name + "_icpt"]
+            pad = [(0, 0)] * (slopes.ndim - 1) + [(1, 0)]
+            return np.pad(slopes, pad), np.pad(icpts, pad)
+
+        ramp = "ramp_slope" in values
+        start = time.perf_counter()
+        result = ipm.solve(
+            values["soc0"],
+            capacity,
+            values["power"],
+            values["eta"],
+            with_floor("cost"),
+            with_floor("carbon"),
+            (values["ramp_slope"], values["ramp_icpt"]) if ramp else None,
+            values.get("terminal"),
+            (CURVE_A, CURVE_B) if self.power_curve else None,
+            self.epsilon,
+        )
+        solve_time = time.perf_counter() - start
+        energy = result.charge - result.discharge
+        status = result.status
+        if status == ipm.SOLVED:
+            status = (
+                SolveStatus.OPTIMAL.value if np.all(np.isfinite(energy)) else "non-finite solution"
+            )
+        objective = schedule_objective(
+            energy, forecast, weights, price, carbon, prev, self.switching_weight
+        )
+        if self.terminal_value:
+            objective -= float(values["terminal"] @ result.soc[:, -1])
+        return FhcSolution(energy, result.soc, objective, status, solve_time, self.solver)
 
 
 def schedule_objective(energy, forecast, weights, price, carbon, prev, switching_weight) -> float:
