@@ -19,8 +19,10 @@ what the instances' forecasts weigh: one ScenarioForecast message (serialised by
 it takes in a bag (written by the run's own recorder, MCAP zstd chunks) at full precision and at
 the precision a fan travels with (`ems_core.contract.fan_precision`), with that stored size times
 8,760 hours; at the end the growth exponent of our time (least squares on log time against log
-buildings). --figure draws time and memory against
-buildings; --json keeps every number with the arguments.
+buildings; and of the largest two sizes, which small sizes' fixed costs do not flatten).
+--also SOLVER measures a second solver beside ours on the same instances (up to --also-max
+buildings). --figure draws time and memory against buildings; --json keeps every number with the
+arguments.
 """
 
 from __future__ import annotations
@@ -169,6 +171,20 @@ def figure(rows: list[dict], path: pathlib.Path, args) -> None:
     ours_s = [r["ours"]["ms"] / 1e3 for r in rows]
     ax_t.loglog(b, ours_s, "o-", label=f"ours ({args.solver}), solve")
     ax_t.loglog(b, [r["ours"]["build_s"] for r in rows], "s--", label="ours, one-off build")
+    other = [r for r in rows if r.get("also")]
+    if other:
+        ax_t.loglog(
+            [r["buildings"] for r in other],
+            [r["also"]["ms"] / 1e3 for r in other],
+            "d-",
+            label=f"{args.also}, solve",
+        )
+        ax_t.loglog(
+            [r["buildings"] for r in other],
+            [r["also"]["build_s"] for r in other],
+            "d:",
+            label=f"{args.also}, one-off build",
+        )
     ref = [r for r in rows if r.get("reference")]
     if ref:
         ax_t.loglog(
@@ -181,6 +197,13 @@ def figure(rows: list[dict], path: pathlib.Path, args) -> None:
     ax_t.set(xlabel="buildings", ylabel="seconds", title="time per FHC solve")
     ax_t.legend(fontsize=8)
     ax_m.loglog(b, [r["ours"]["peak_mb"] for r in rows], "o-", label="ours (process peak)")
+    if other:
+        ax_m.loglog(
+            [r["buildings"] for r in other],
+            [r["also"]["peak_mb"] for r in other],
+            "d-",
+            label=f"{args.also} (process peak)",
+        )
     if ref:
         ax_m.loglog(
             [r["buildings"] for r in ref],
@@ -210,6 +233,8 @@ def main() -> None:
     parser.add_argument("--scenarios", type=int, default=75)
     parser.add_argument("--horizon", type=int, default=24)
     parser.add_argument("--solver", default="piqp")
+    parser.add_argument("--also", help="a second solver measured beside, e.g. piqp")
+    parser.add_argument("--also-max", type=int, default=10**9, help="--also up to this size")
     parser.add_argument("--reference-max", type=int, default=112, help="HiGHS up to this size")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--figure", help="write the scaling figure (PNG) here")
@@ -223,16 +248,29 @@ def main() -> None:
         "each size in its own process",
         flush=True,
     )
+    also = argparse.Namespace(**{**vars(args), "solver": args.also}) if args.also else None
     print(
         f"{'buildings':>9} {'build s':>8} {'ours ms':>9} {'HiGHS ms':>10} {'ratio':>7} "
         f"{'max rel gap':>12} {'ours MB':>8} {'HiGHS MB':>9} {'msg MB':>8} {'bag MB':>7} "
-        f"{'fan prec.':>9} {'GB/year':>8}",
+        f"{'fan prec.':>9} {'GB/year':>8}"
+        + (
+            f" {args.also + ' ms':>10} {args.also + ' gap':>10} {args.also + ' MB':>9}"
+            if also
+            else ""
+        ),
         flush=True,
     )
     rows = []
     for b in sizes:
         ours = in_child(measure_ours, b, args)
         row = {"buildings": b, "ours": ours}
+        extra = ""
+        if also and b <= args.also_max:
+            other = in_child(measure_ours, b, also)
+            row["also"] = other
+            pairs = zip(ours["objectives"], other["objectives"])
+            row["also_max_rel_gap"] = max(abs(o - r) / max(abs(r), 1e-12) for o, r in pairs)
+            extra = f" {other['ms']:10.1f} {row['also_max_rel_gap']:10.2e} {other['peak_mb']:9.0f}"
         ref_ms, gap, ratio, ref_mb = f"{'-':>10}", f"{'-':>12}", f"{'-':>7}", f"{'-':>9}"
         if b <= args.reference_max:
             ref = in_child(measure_reference, b, args)
@@ -246,7 +284,7 @@ def main() -> None:
             f"{b:9d} {ours['build_s']:8.1f} {ours['ms']:9.1f} {ref_ms} {ratio} {gap} "
             f"{ours['peak_mb']:8.0f} {ref_mb} {ours['message_mb']:8.3f} "
             f"{ours['stored_mb_full']:7.3f} {ours['stored_mb_fan']:9.3f} "
-            f"{ours['stored_mb_fan'] * 8760 / 1e3:8.2f}",
+            f"{ours['stored_mb_fan'] * 8760 / 1e3:8.2f}" + extra,
             flush=True,
         )
         rows.append(row)
@@ -255,6 +293,18 @@ def main() -> None:
         slope = float(np.polyfit(np.log(sizes), np.log([r["ours"]["ms"] for r in rows]), 1)[0])
         summary["growth_exponent"] = slope
         print(f"growth exponent of ours, {sizes[0]} to {sizes[-1]} buildings: {slope:.2f}")
+        if len(sizes) > 2:  # the small sizes are overhead-bound: the largest two say more
+            top = float(np.log(rows[-1]["ours"]["ms"] / rows[-2]["ours"]["ms"]))
+            top /= float(np.log(sizes[-1] / sizes[-2]))
+            summary["growth_exponent_top"] = top
+            print(f"growth exponent of ours, {sizes[-2]} to {sizes[-1]} buildings: {top:.2f}")
+        with_also = [r for r in rows if "also" in r]
+        if len(with_also) > 1:
+            x = [r["buildings"] for r in with_also]
+            y = [r["also"]["ms"] for r in with_also]
+            slope_also = float(np.polyfit(np.log(x), np.log(y), 1)[0])
+            summary["growth_exponent_also"] = slope_also
+            print(f"growth exponent of {args.also}, {x[0]} to {x[-1]} buildings: {slope_also:.2f}")
     if args.json:
         pathlib.Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         pathlib.Path(args.json).write_text(json.dumps(summary, indent=2))

@@ -14,7 +14,9 @@ def test_bench_scale_writes_table_json_and_figure(tmp_path):
         [
             sys.executable,
             str(ROOT / "benchmarks" / "bench_scale.py"),
-            "--sizes", "2,4",
+            "--sizes", "2,3,4",
+            "--solver", "ipm",
+            "--also", "piqp",
             "--instances", "1",
             "--scenarios", "3",
             "--horizon", "6",
@@ -27,11 +29,14 @@ def test_bench_scale_writes_table_json_and_figure(tmp_path):
     )  # fmt: skip
     assert run.returncode == 0, run.stderr
     assert "growth exponent of ours, 2 to 4 buildings" in run.stdout
+    assert "growth exponent of ours, 3 to 4 buildings" in run.stdout
+    assert "growth exponent of piqp, 2 to 4 buildings" in run.stdout
     summary = json.loads(out_json.read_text())
     assert summary["args"]["scenarios"] == 3
-    assert [r["buildings"] for r in summary["sizes"]] == [2, 4]
+    assert [r["buildings"] for r in summary["sizes"]] == [2, 3, 4]
     for row in summary["sizes"]:
-        assert row["ours"]["statuses"] == ["optimal"]
+        assert row["ours"]["statuses"] == row["also"]["statuses"] == ["optimal"]
+        assert row["also_max_rel_gap"] <= 1e-6  # ipm and piqp: the same optimum
         assert row["max_rel_gap"] <= 1e-6  # the same optimum as HiGHS on the plain LP
         assert row["ours"]["peak_mb"] > 0 and row["reference"]["peak_mb"] > 0
         # The fan at contract precision is stored smaller than at full precision.

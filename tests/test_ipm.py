@@ -80,6 +80,7 @@ def test_serial_and_parallel_kernels_give_the_same_plan(monkeypatch):
     plans = []
     for threshold in (10**12, 0):  # never parallel, always parallel
         monkeypatch.setattr(ipm, "PARALLEL_FROM", threshold)
+        monkeypatch.setattr(ipm, "PARALLEL_FROM_BH", threshold)
         plans.append(FhcProblem(7, 24, 75, 0.5, solver="ipm").solve(**inst))
     assert plans[0].status == plans[1].status == "optimal"
     np.testing.assert_allclose(plans[0].energy_kwh, plans[1].energy_kwh, rtol=0, atol=1e-9)
@@ -97,3 +98,20 @@ def test_a_peak_term_with_ipm_is_a_config_error():
     with pytest.raises(ConfigError, match="^peak_weight: 1.0 needs solver piqp or ipopt"):
         load_config(PARAMS, ["solver=ipm", "peak_weight=1"])
     assert load_config(PARAMS, ["solver=ipm"])["solver"] == "ipm"
+
+
+@pytest.mark.parametrize("case", ["stalls_near_the_optimum", "singular_at_the_end"])
+def test_hours_of_the_stochastic_year_that_once_failed(case):
+    """Two optimiser inputs of the study's stochastic graph year (75 gaussian_proportional
+    scenarios, phase 3). On the first, rounding took over near the optimum and the iterates
+    diverged to the iteration limit; on the second the last Schur complement was singular, which
+    raised. Both have an iterate within the tolerances before that: it is the answer."""
+    data = np.load(pathlib.Path(__file__).parent / "data" / "ipm" / f"{case}.npz")
+    inst = {k: data[k] for k in data.files if k != "switching_weight"}
+    inst["prev_district_net"] = float(inst["prev_district_net"])
+    B, N = inst["forecast"].shape[1], inst["forecast"].shape[0]
+    lam = float(data["switching_weight"])
+    ours = FhcProblem(B, 24, N, lam, solver="ipm").solve(**inst)
+    piqp = FhcProblem(B, 24, N, lam, solver="piqp").solve(**inst)
+    assert ours.status == piqp.status == "optimal"
+    assert ours.objective == pytest.approx(piqp.objective, rel=1e-8)

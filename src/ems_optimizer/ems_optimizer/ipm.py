@@ -24,6 +24,7 @@ PIQP on districts.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from types import SimpleNamespace
 
 import numpy as np
 from numba import njit, prange
@@ -36,8 +37,9 @@ PRIMAL_TOL = 1e-9  # rows, kWh (and the scaled objective's units for the epigrap
 DUAL_TOL = 1e-7  # marginals are ~1 per kWh once the objective is scaled by B H
 STALL = 8  # iterations without halving the merit before the best iterate is judged ...
 STALL_FROM = 1e3  # ... once it is within this many times the tolerances
-LOOSE = 100.0  # how much looser than the tolerances a stalled iterate may be and still count
+LOOSE = 1e3  # how much looser than the tolerances a stalled iterate may be and still count
 PARALLEL_FROM = 20_000
+PARALLEL_FROM_BH = 2_000  # building-hours: from here the building loops run on all cores
 
 _jit = njit(cache=True, error_model="numpy")
 _pjit = njit(cache=True, error_model="numpy", parallel=True)
@@ -92,20 +94,20 @@ def warm() -> None:
     (cache=True), so scripts/setup.sh runs this once and no node's first plan waits on the
     compiler (about ten seconds).
     """
-    global PARALLEL_FROM
+    global PARALLEL_FROM, PARALLEL_FROM_BH
     rng = np.random.default_rng(0)
     B, H, P = 2, 3, 3
     slopes = np.sort(rng.uniform(0.0, 1.0, (B, H, P)), -1)
     icpts = rng.uniform(-1.0, 1.0, (B, H, P))
     district = (np.sort(rng.uniform(0.0, 1.0, (H, P)), -1), rng.uniform(-1.0, 1.0, (H, P)))
     ramp = (np.array([-1.0, 1.0]) * np.ones((H, 2)), np.zeros((H, 2)))
-    saved = PARALLEL_FROM
+    saved = PARALLEL_FROM, PARALLEL_FROM_BH
     try:
-        for PARALLEL_FROM in (saved, 0):
+        for PARALLEL_FROM, PARALLEL_FROM_BH in (saved, (0, 0)):
             solve(np.ones(B), np.full(B, 2.0), np.ones(B), np.full((B, H), 0.9), district,
                   (slopes, icpts), ramp, np.full(B, 0.1), epsilon=1e-7)  # fmt: skip
     finally:
-        PARALLEL_FROM = saved
+        PARALLEL_FROM, PARALLEL_FROM_BH = saved
 
 
 class _Group:
@@ -226,6 +228,7 @@ class _Core:
         self.h = np.ascontiguousarray(np.stack([r[1] for r in rows]))  # G loc + slack = h
         self.terminal = None if terminal is None else self.scale * np.asarray(terminal, float)
         self.E = _e_columns(self.g_x)  # E' as H right-hand sides
+        self.k = _PARALLEL if B * H >= PARALLEL_FROM_BH else _SERIAL
 
     def local(self, w, values=True):
         return _local(w, self.soc0 if values else np.zeros(self.B))
@@ -245,7 +248,8 @@ class _Core:
         w[..., 1] = 0.5 * self.h[3]  # c = 0, s at half capacity
         loc = self.local(w)
         X = self.x_of(loc).sum(0)
-        sl = np.maximum(self.h - _rows_apply(self.G, loc), 1.0)
+        k = self.k
+        sl = np.maximum(self.h - k.rows_apply(self.G, loc), 1.0)
         zl = 0.1 / sl
         reach = {"carbon": self.h[1], "cost": self.h[1].sum(0), "ramp": 2 * self.h[1].sum(0)}
         phi0 = self._phis(loc, X)
@@ -256,123 +260,104 @@ class _Core:
         best, best_merit, since = None, np.inf, 0
         status, it = "iteration limit", 0
         ramped = "ramp" in groups
-        Dm = np.eye(H) - np.eye(H, k=-1)
-        for it in range(1, MAX_ITER + 1):
-            loc = self.local(w)
-            phi = self._phis(loc, X)
-            rp_l = _rows_apply(self.G, loc) + sl - self.h
-            dual_phi = {n: g.residuals(phi[n]) for n, g in groups.items()}
-            grad_loc = _rows_adjoint(self.G, zl)
-            grad_loc += (dual_phi["carbon"] - mu_eq)[..., None] * self.g_x
-            if self.eps2:
-                grad_loc += self.eps2 * _tie_gradient(self.g_d, loc)
-            rd_w = _scatter(grad_loc)
-            if self.terminal is not None:
-                rd_w[:, -1, 1] -= self.terminal
-            rd_X = dual_phi["cost"] + mu_eq
-            if ramped:
-                rd_X += _diff_t(dual_phi["ramp"])
-            r_e = X - self.x_of(loc).sum(0)
-            gap = float(_dot_all(sl, zl) + sum(g.gap() for g in groups.values()))
-            pobj = sum(g.objective() for g in groups.values())
-            if self.terminal is not None:
-                pobj -= float(self.terminal @ w[:, -1, 1])
-            res = (
-                gap / max(1.0, abs(pobj)) / GAP_TOL,
-                max(
-                    np.abs(rp_l).max(),
-                    np.abs(r_e).max() / max(1.0, np.abs(X).max()),
-                    *(g.primal_res for g in groups.values()),
-                )
-                / PRIMAL_TOL,
-                max(np.abs(rd_w).max(), np.abs(rd_X).max(), *(g.dual_res for g in groups.values()))
-                / DUAL_TOL,
-            )
-            merit = max(res)
-            if not np.isfinite(merit):
-                break
-            if merit <= 1.0:
-                status, best = SOLVED, (w, X)
-                break
-            if merit < 0.5 * best_merit or merit > STALL_FROM:
-                best_merit, since = min(merit, best_merit), 0
-            else:
-                since += 1
-            if merit <= best_merit * 1.0000001:
-                best = (w, X)
-            if since >= STALL:
-                break
-            mu = gap / m
-            # the Newton matrix, reduced to (c, s) per building and X
-            Dl = zl / sl
-            curv = {n: g.curvature() for n, g in groups.items()}
-            M3, diag, off = _newton_blocks(
-                Dl, self.G, curv["carbon"], self.g_x, self.g_d, self.eps2
-            )
-            inv = _chain_factor(diag, off)
-            MX = np.diag(curv["cost"])
-            if ramped:
-                MX = MX + Dm.T @ (curv["ramp"][:, None] * Dm)
-            Einv = _chain_solve(inv, off, self.E)  # M^-1 E'
-            schur = np.eye(H) + MX @ _apply_e(self.g_x, Einv)
-
-            def reduced(r_w, r_X, r_e):
-                """(dw, dX, dmu) of M dw - E' dmu = -r_w, MX dX + dmu = -r_X, dX - E dw = -r_e."""
-                Mr = _chain_solve(inv, off, r_w[..., None])[..., 0]
-                rhs = -r_X + MX @ (r_e + _apply_e(self.g_x, Mr[..., None])[:, 0])
-                dmu = np.linalg.solve(schur, rhs)
-                dw = -Mr + Einv @ dmu
-                dX = -r_e + self.x_of(self.local(dw, values=False)).sum(0)
-                return dw, dX, dmu
-
-            def refined(r_w, r_X, r_e):  # one step of iterative refinement
-                dw, dX, dmu = reduced(r_w, r_X, r_e)
-                dloc = self.local(dw, values=False)
-                R_w = _scatter(_apply_m3(M3, dloc, self.g_x, dmu)) + r_w
-                R_X = MX @ dX + dmu + r_X
-                R_e = dX - self.x_of(dloc).sum(0) + r_e
-                cw, cX, cmu = reduced(R_w, R_X, R_e)
-                return dw + cw, dX + cX, dmu + cmu
-
-            def direction(rc_l, slot, sigma_mu=None, aff=None):
-                """The Newton direction for the linear rows' complementarity target rc_l (the
-                groups' from `aff`), with the largest steps (primal, dual) it allows.
-                """
-                rho_l = (zl * rp_l - rc_l) / sl
-                psi = {n: g.rhs(sigma_mu, aff and aff[5][n]) for n, g in groups.items()}
-                r_loc = grad_loc + _rows_adjoint(self.G, rho_l)
-                r_loc += (psi["carbon"] - dual_phi["carbon"])[..., None] * self.g_x
-                r_w = _scatter(r_loc)
+        try:
+            for it in range(1, MAX_ITER + 1):
+                loc = self.local(w)
+                phi = self._phis(loc, X)
+                rp_l = k.rows_apply(self.G, loc) + sl - self.h
+                dual_phi = {n: g.residuals(phi[n]) for n, g in groups.items()}
+                grad_loc = k.rows_adjoint(self.G, zl)
+                grad_loc += (dual_phi["carbon"] - mu_eq)[..., None] * self.g_x
+                if self.eps2:
+                    grad_loc += self.eps2 * _tie_gradient(self.g_d, loc)
+                rd_w = _scatter(grad_loc)
                 if self.terminal is not None:
-                    r_w[:, -1, 1] -= self.terminal
-                r_X = rd_X - dual_phi["cost"] + psi["cost"]
+                    rd_w[:, -1, 1] -= self.terminal
+                rd_X = dual_phi["cost"] + mu_eq
                 if ramped:
-                    r_X += _diff_t(psi["ramp"] - dual_phi["ramp"])
-                dw, dX, dmu = refined(r_w, r_X, r_e)
-                dloc = self.local(dw, values=False)
-                dphi = self._phis(dloc, dX)
-                Gd = _rows_apply(self.G, dloc)
-                steps = {n: g.step(dphi[n], slot) for n, g in groups.items()}
-                dsl, dzl = -rp_l - Gd, rho_l + Dl * Gd
-                ap, ad = _ratio2(sl, dsl, zl, dzl)
-                ap = min([ap] + [st[3] for st in steps.values()])
-                ad = min([ad] + [st[4] for st in steps.values()])
-                return dw, dX, dmu, dsl, dzl, steps, ap, ad
+                    rd_X += _diff_t(dual_phi["ramp"])
+                r_e = X - self.x_of(loc).sum(0)
+                gap = float(_dot_all(sl, zl) + sum(g.gap() for g in groups.values()))
+                pobj = sum(g.objective() for g in groups.values())
+                if self.terminal is not None:
+                    pobj -= float(self.terminal @ w[:, -1, 1])
+                res = (
+                    gap / max(1.0, abs(pobj)) / GAP_TOL,
+                    max(
+                        np.abs(rp_l).max(),
+                        np.abs(r_e).max() / max(1.0, np.abs(X).max()),
+                        *(g.primal_res for g in groups.values()),
+                    )
+                    / PRIMAL_TOL,
+                    max(
+                        np.abs(rd_w).max(),
+                        np.abs(rd_X).max(),
+                        *(g.dual_res for g in groups.values()),
+                    )
+                    / DUAL_TOL,
+                )
+                merit = max(res)
+                if merit <= 1.0:
+                    status, best = SOLVED, (w, X)
+                    break
+                diverging = best_merit <= STALL_FROM and merit > 10 * best_merit
+                if diverging or not np.isfinite(merit):
+                    status = "stalled"  # rounding has taken over near the optimum
+                    break
+                if merit < 0.5 * best_merit or merit > STALL_FROM:
+                    best_merit, since = min(merit, best_merit), 0
+                else:
+                    since += 1
+                if merit <= best_merit * 1.0000001:
+                    best = (w, X)
+                if since >= STALL:
+                    status = "stalled"
+                    break
+                mu = gap / m
+                Dl = zl / sl
+                newton = _Newton(self, Dl, {n: g.curvature() for n, g in groups.items()})
 
-            aff = direction(sl * zl, 0)
-            ap, ad = min(1.0, aff[6]), min(1.0, aff[7])
-            mu_aff = (
-                _gap_after(sl, zl, aff[3], aff[4], ap, ad)
-                + sum(g.gap_after(ap, ad, aff[5][n]) for n, g in groups.items())
-            ) / m
-            sigma_mu = (mu_aff / mu) ** 3 * mu  # Mehrotra's centring
-            rc_l = sl * zl + aff[3] * aff[4] - sigma_mu
-            dw, dX, dmu, dsl, dzl, steps, ap, ad = direction(rc_l, 1, sigma_mu, aff)
-            ap, ad = min(1.0, STEP * ap), min(1.0, STEP * ad)
-            w, X, sl = w + ap * dw, X + ap * dX, sl + ap * dsl
-            mu_eq, zl = mu_eq + ad * dmu, zl + ad * dzl
-            for n, g in groups.items():
-                g.move(ap, ad, steps[n])
+                def direction(rc_l, slot, sigma_mu=None, aff=None):
+                    """The Newton direction for the linear rows' complementarity target rc_l (the
+                    groups' from `aff`), with the largest steps (primal, dual) it allows.
+                    """
+                    rho_l = (zl * rp_l - rc_l) / sl
+                    psi = {n: g.rhs(sigma_mu, aff and aff[5][n]) for n, g in groups.items()}
+                    r_loc = grad_loc + k.rows_adjoint(self.G, rho_l)
+                    r_loc += (psi["carbon"] - dual_phi["carbon"])[..., None] * self.g_x
+                    r_w = _scatter(r_loc)
+                    if self.terminal is not None:
+                        r_w[:, -1, 1] -= self.terminal
+                    r_X = rd_X - dual_phi["cost"] + psi["cost"]
+                    if ramped:
+                        r_X += _diff_t(psi["ramp"] - dual_phi["ramp"])
+                    dw, dX, dmu = newton.solve(r_w, r_X, r_e)
+                    dloc = self.local(dw, values=False)
+                    dphi = self._phis(dloc, dX)
+                    Gd = k.rows_apply(self.G, dloc)
+                    steps = {n: g.step(dphi[n], slot) for n, g in groups.items()}
+                    dsl, dzl = -rp_l - Gd, rho_l + Dl * Gd
+                    ap, ad = _ratio2(sl, dsl, zl, dzl)
+                    ap = min([ap] + [st[3] for st in steps.values()])
+                    ad = min([ad] + [st[4] for st in steps.values()])
+                    return dw, dX, dmu, dsl, dzl, steps, ap, ad
+
+                aff = direction(sl * zl, 0)
+                ap, ad = min(1.0, aff[6]), min(1.0, aff[7])
+                mu_aff = (
+                    _gap_after(sl, zl, aff[3], aff[4], ap, ad)
+                    + sum(g.gap_after(ap, ad, aff[5][n]) for n, g in groups.items())
+                ) / m
+                sigma_mu = (mu_aff / mu) ** 3 * mu  # Mehrotra's centring
+                rc_l = sl * zl + aff[3] * aff[4] - sigma_mu
+                dw, dX, dmu, dsl, dzl, steps, ap, ad = direction(rc_l, 1, sigma_mu, aff)
+                ap, ad = min(1.0, STEP * ap), min(1.0, STEP * ad)
+                w, X, sl = w + ap * dw, X + ap * dX, sl + ap * dsl
+                mu_eq, zl = mu_eq + ad * dmu, zl + ad * dzl
+                for n, g in groups.items():
+                    g.move(ap, ad, steps[n])
+        except np.linalg.LinAlgError as exc:  # a singular Schur complement: keep the best
+            status = f"numerical breakdown ({exc})"
         if status != SOLVED and best is not None and best_merit <= LOOSE:
             status = SOLVED  # stalled within LOOSE times the tolerances: rounding, not the LP
         if best is None:
@@ -382,6 +367,48 @@ class _Core:
         loc = self.local(w)
         d = np.einsum("bhk,bhk->bh", self.g_d, loc)
         return Result(loc[..., 0].copy(), d, w[..., 1].copy(), status, it)
+
+
+class _Newton:
+    """One iteration's Newton system, reduced to (c, s) per building and X:
+    M dw - E' dmu = -r_w, MX dX + dmu = -r_X, dX - E dw = -r_e. M is the buildings' block chain,
+    MX the district terms' curvature in X; one H x H Schur complement joins them.
+    """
+
+    def __init__(self, core, Dl, curv):
+        H = core.H
+        self.core = core
+        k = self.k = core.k
+        self.M3, diag, self.off = k.newton_blocks(
+            Dl, core.G, curv["carbon"], core.g_x, core.g_d, core.eps2
+        )
+        self.inv = _chain_factor(diag, self.off)
+        self.MX = np.diag(curv["cost"])
+        if "ramp" in curv:
+            Dm = np.eye(H) - np.eye(H, k=-1)
+            self.MX += Dm.T @ (curv["ramp"][:, None] * Dm)
+        self.Einv = k.chain_solve(self.inv, self.off, core.E)  # M^-1 E'
+        self.schur = np.eye(H) + self.MX @ k.apply_e(core.g_x, self.Einv)
+
+    def _reduced(self, r_w, r_X, r_e):
+        core = self.core
+        Mr = self.k.chain_solve(self.inv, self.off, r_w[..., None])[..., 0]
+        rhs = -r_X + self.MX @ (r_e + self.k.apply_e(core.g_x, Mr[..., None])[:, 0])
+        dmu = np.linalg.solve(self.schur, rhs)  # LinAlgError if singular: `run` catches it
+        dw = self.k.combine(Mr, self.Einv, dmu)
+        dX = -r_e + core.x_of(core.local(dw, values=False)).sum(0)
+        return dw, dX, dmu
+
+    def solve(self, r_w, r_X, r_e):
+        """(dw, dX, dmu), with one step of iterative refinement."""
+        core = self.core
+        dw, dX, dmu = self._reduced(r_w, r_X, r_e)
+        dloc = core.local(dw, values=False)
+        R_w = _scatter(_apply_m3(self.M3, dloc, core.g_x, dmu)) + r_w
+        R_X = self.MX @ dX + dmu + r_X
+        R_e = dX - core.x_of(dloc).sum(0) + r_e
+        cw, cX, cmu = self._reduced(R_w, R_X, R_e)
+        return dw + cw, dX + cX, dmu + cmu
 
 
 def _diff_t(v):
@@ -445,12 +472,11 @@ def _tie_gradient(gd, loc):
     return out
 
 
-@_jit
 def _rows_apply(G, loc):
     R, B, H = G.shape[0], G.shape[1], G.shape[2]
     out = np.empty((R, B, H))
-    for r in range(R):
-        for b in range(B):
+    for b in prange(B):
+        for r in range(R):
             for t in range(H):
                 v = 0.0
                 for k in range(3):
@@ -459,24 +485,22 @@ def _rows_apply(G, loc):
     return out
 
 
-@_jit
 def _rows_adjoint(G, z):
     R, B, H = G.shape[0], G.shape[1], G.shape[2]
     out = np.zeros((B, H, 3))
-    for r in range(R):
-        for b in range(B):
+    for b in prange(B):
+        for r in range(R):
             for t in range(H):
                 for k in range(3):
                     out[b, t, k] += G[r, b, t, k] * z[r, b, t]
     return out
 
 
-@_jit
 def _newton_blocks(Dl, G, curv, gx, gd, eps2):
     """The local 3 x 3 Newton blocks, and the chain's 2 x 2 diagonal and off-diagonal blocks."""
     R, B, H = G.shape[0], G.shape[1], G.shape[2]
     M3 = np.zeros((B, H, 3, 3))
-    for b in range(B):
+    for b in prange(B):
         for t in range(H):
             for k in range(3):
                 for j in range(3):
@@ -487,7 +511,7 @@ def _newton_blocks(Dl, G, curv, gx, gd, eps2):
             M3[b, t, 0, 0] += eps2
     diag = np.empty((B, H, 2, 2))
     off = np.empty((B, H, 2))
-    for b in range(B):
+    for b in prange(B):
         for t in range(H):
             for k in range(2):
                 for j in range(2):
@@ -537,13 +561,12 @@ def _chain_factor(diag, off):
     return inv
 
 
-@_jit
 def _chain_solve(inv, off, rhs):
     """M^-1 rhs for rhs (B, H, 2, m)."""
     B, H, m = rhs.shape[0], rhs.shape[1], rhs.shape[3]
     x = np.empty((B, H, 2, m))
     y = rhs.copy()
-    for b in range(B):
+    for b in prange(B):
         for t in range(1, H):  # y_t -= off_t (S_{t-1}^-1 y_{t-1})[1]
             for j in range(m):
                 v = inv[b, t - 1, 1, 0] * y[b, t - 1, 0, j]
@@ -575,19 +598,38 @@ def _e_columns(gx):
     return out
 
 
-@_jit
 def _apply_e(gx, v):
     """E v for directions v (B, H, 2, m) -> (H, m)."""
     B, H, m = v.shape[0], v.shape[1], v.shape[3]
     out = np.zeros((H, m))
-    for b in range(B):
-        for t in range(H):
+    for t in prange(H):
+        for b in range(B):
             for j in range(m):
                 e = gx[b, t, 0] * v[b, t, 0, j] + gx[b, t, 1] * v[b, t, 1, j]
                 if t:
                     e += gx[b, t, 2] * v[b, t - 1, 1, j]
                 out[t, j] += e
     return out
+
+
+def _combine(Mr, Einv, dmu):
+    """-Mr + Einv dmu: dw once the Schur complement gave dmu."""
+    B, H, m = Einv.shape[0], Einv.shape[1], Einv.shape[3]
+    out = np.empty((B, H, 2))
+    for b in prange(B):
+        for t in range(H):
+            for k in range(2):
+                v = -Mr[b, t, k]
+                for j in range(m):
+                    v += Einv[b, t, k, j] * dmu[j]
+                out[b, t, k] = v
+    return out
+
+
+_BUILDING_KERNELS = (_rows_apply, _rows_adjoint, _newton_blocks, _chain_solve, _apply_e, _combine)
+# each twice: serial, and parallel over buildings for districts from PARALLEL_FROM_BH on
+_SERIAL = SimpleNamespace(**{f.__name__[1:]: _jit(f) for f in _BUILDING_KERNELS})
+_PARALLEL = SimpleNamespace(**{f.__name__[1:]: _pjit(f) for f in _BUILDING_KERNELS})
 
 
 # -- compiled kernels: slacks and duals ----------------------------------------------------------
