@@ -10,7 +10,7 @@ Districts come from the real buildings (`ems_site.district.tile` of CityLearn 20
 the optimiser's input at an hour of the year: SOC at half capacity, the tariff and carbon of the
 next H hours, and N equiprobable scenarios of each building's net load, the true one times
 (1 + 0.2 z) with z seeded standard normal draws (the shape of `gaussian_proportional`). Each size
-is solved by FhcProblem with the default solver (built once, re-solved) and, up to
+is solved by FhcProblem with --solver (default ipm; CasADi ones built once, re-solved) and, up to
 --reference-max buildings, as the independently written plain LP of tests/reference_lp.py by
 HiGHS's interior point (timing only linprog). Each size runs in its own process (so
 its peak memory is its own): prints per size the one-off build time of the CasADi problem, the
@@ -232,7 +232,7 @@ def main() -> None:
     parser.add_argument("--instances", type=int, default=3)
     parser.add_argument("--scenarios", type=int, default=75)
     parser.add_argument("--horizon", type=int, default=24)
-    parser.add_argument("--solver", default="piqp")
+    parser.add_argument("--solver", default="ipm")
     parser.add_argument("--also", help="a second solver measured beside, e.g. piqp")
     parser.add_argument("--also-max", type=int, default=10**9, help="--also up to this size")
     parser.add_argument("--reference-max", type=int, default=112, help="HiGHS up to this size")

@@ -115,3 +115,12 @@ def test_hours_of_the_stochastic_year_that_once_failed(case):
     piqp = FhcProblem(B, 24, N, lam, solver="piqp").solve(**inst)
     assert ours.status == piqp.status == "optimal"
     assert ours.objective == pytest.approx(piqp.objective, rel=1e-8)
+
+
+def test_auto_takes_ipm_for_scenarios_and_districts_and_piqp_for_the_rest():
+    assert FhcProblem(7, 24, 1, solver="auto").solver == "piqp"  # the deterministic study
+    assert FhcProblem(7, 24, 75, solver="auto").solver == "ipm"  # the stochastic one
+    assert FhcProblem(250, 24, 1, solver="auto").solver == "ipm"
+    assert FhcProblem(7, 24, 75, solver="auto", peak_weight=1.0).solver == "piqp"
+    # a reduced copy decides again for its own size
+    assert FhcProblem(7, 24, 75, solver="auto").with_scenarios(1).solver == "piqp"

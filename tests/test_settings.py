@@ -105,9 +105,10 @@ def test_the_optimiser_node_plans_with_the_forecasters_scenario_count_by_default
 
 def test_every_named_option_has_an_implementation():
     from ems_forecaster.scenarios import make_generator
-    from ems_optimizer.fhc import _SUCCESS
+    from ems_optimizer.fhc import _SUCCESS, auto_solver
 
-    assert set(_SUCCESS) == set(settings.SOLVERS)
+    assert set(_SUCCESS) | {"auto"} == set(settings.SOLVERS)
+    assert {auto_solver(7, 1), auto_solver(7, 75), auto_solver(7, 75, 1.0)} <= set(_SUCCESS)
     for name in (
         settings.GENERATORS
     ):  # an unknown name says "unknown"; a known one at most needs its library

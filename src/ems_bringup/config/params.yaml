@@ -48,8 +48,8 @@
     horizon: 24
     # ramping term in the objective (lambda 0.5, else 0)
     switching_costs: true
-    # FHC solver: piqp or ipopt (CasADi), or ipm (structured interior point, for large districts; no peak term) (one of piqp, ipopt, ipm)
-    solver: "piqp"
+    # FHC solver: piqp or ipopt (CasADi), ipm (structured interior point, for scenarios and large districts; no peak term), or auto (ipm where it is the faster, else piqp) (one of auto, piqp, ipopt, ipm)
+    solver: "auto"
     # one-way efficiency the FHC plans with (sqrt 0.83: CityLearn's below 30 % of rated power); 0: the square root of the community's round trip (>= 0; <= 1)
     model_efficiency: 0.9110434
     # scenarios each solve plans with, selected from the forecast's (fast forward selection, weights moved to the nearest kept); 0: all (>= 0)

@@ -14,7 +14,7 @@ import math
 
 FORECAST_MODES = ("point", "scenarios", "perfect", "replay")
 GENERATORS = ("gaussian_proportional", "residual_trajectories", "perfect")
-SOLVERS = ("piqp", "ipopt", "ipm")
+SOLVERS = ("auto", "piqp", "ipopt", "ipm")
 
 
 def setting(
@@ -135,9 +135,9 @@ class PlanSettings:
     horizon: int = setting(24, "optimiser horizon H; 24h: in hours", "steps", 1)
     switching_costs: bool = setting(True, "ramping term in the objective (lambda 0.5, else 0)")
     solver: str = setting(
-        "piqp",
-        "FHC solver: piqp or ipopt (CasADi), or ipm (structured interior point, for large "
-        "districts; no peak term)",
+        "auto",
+        "FHC solver: piqp or ipopt (CasADi), ipm (structured interior point, for scenarios and "
+        "large districts; no peak term), or auto (ipm where it is the faster, else piqp)",
         choices=SOLVERS,
     )
     model_efficiency: float = setting(

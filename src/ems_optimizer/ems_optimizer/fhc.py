@@ -52,6 +52,9 @@ from ems_core.status import SolveStatus
 # Not offered: "osqp" (first order, not exact enough) and "highs", whose QP solver
 # cycles on this problem, printing "dimension mismatch" forever (cf. ERGO-Code/HiGHS#1583).
 SOLVERS = settings.SOLVERS  # the names are the settings'
+# `auto` picks ipm from this many buildings x scenarios on: below it PIQP's sparse factorisation
+# beats ipm's per-iteration overhead (docs/results.md, "A solver built for the problem").
+AUTO_IPM_FROM = 200
 _SUCCESS = {"ipopt": "Solve_Succeeded", "piqp": "solved", "ipm": "solved"}  # each one's word
 
 # CityLearn's capacity-power curve [[0, 1], [0.8, 1], [1, 0.2]]: above 80 % SOC the power limit
@@ -133,6 +136,9 @@ class FhcProblem:
             raise ValueError(f"terminal_value: expected a value in [0, 1], got {terminal_value}")
         if not (np.isfinite(epsilon) and epsilon > 0):
             raise ValueError(f"epsilon: expected a finite value > 0, got {epsilon}")
+        self.requested_solver = solver
+        if solver == "auto":
+            solver = auto_solver(n_buildings, n_scenarios, peak_weight)
         if solver == "ipm" and peak_weight > 0:
             raise ValueError("peak_weight: the ipm solver has no peak term (use piqp or ipopt)")
         B, H, N = n_buildings, horizon, n_scenarios
@@ -248,7 +254,7 @@ class FhcProblem:
             self.horizon,
             n_scenarios,
             self.switching_weight,
-            self.solver,
+            self.requested_solver,
             self.epsilon,
             self.power_curve,
             self.peak_weight,
@@ -402,6 +408,13 @@ class FhcProblem:
         if self.terminal_value:
             objective -= float(values["terminal"] @ result.soc[:, -1])
         return FhcSolution(energy, result.soc, objective, status, solve_time, self.solver)
+
+
+def auto_solver(n_buildings: int, n_scenarios: int, peak_weight: float = 0.0) -> str:
+    """What `auto` solves with: ipm from AUTO_IPM_FROM buildings x scenarios on, unless the
+    problem has a peak term (ipm has none); piqp otherwise."""
+    big = n_buildings * n_scenarios >= AUTO_IPM_FROM
+    return "ipm" if big and not peak_weight else "piqp"
 
 
 def schedule_objective(energy, forecast, weights, price, carbon, prev, switching_weight) -> float:
