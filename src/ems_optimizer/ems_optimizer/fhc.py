@@ -412,7 +412,8 @@ class FhcProblem:
 
 def auto_solver(n_buildings: int, n_scenarios: int, peak_weight: float = 0.0) -> str:
     """What `auto` solves with: ipm from AUTO_IPM_FROM buildings x scenarios on, unless the
-    problem has a peak term (ipm has none); piqp otherwise."""
+    problem has a peak term (ipm has none); piqp otherwise.
+    """
     big = n_buildings * n_scenarios >= AUTO_IPM_FROM
     return "ipm" if big and not peak_weight else "piqp"
 
