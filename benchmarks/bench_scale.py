@@ -170,7 +170,8 @@ def figure(rows: list[dict], path: pathlib.Path, args) -> None:
     fig, (ax_t, ax_m) = plt.subplots(1, 2, figsize=(11, 4.2))
     ours_s = [r["ours"]["ms"] / 1e3 for r in rows]
     ax_t.loglog(b, ours_s, "o-", label=f"ours ({args.solver}), solve")
-    ax_t.loglog(b, [r["ours"]["build_s"] for r in rows], "s--", label="ours, one-off build")
+    if max(r["ours"]["build_s"] for r in rows) >= 1e-2:  # ipm has nothing to build
+        ax_t.loglog(b, [r["ours"]["build_s"] for r in rows], "s--", label="ours, one-off build")
     other = [r for r in rows if r.get("also")]
     if other:
         ax_t.loglog(
