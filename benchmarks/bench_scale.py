@@ -166,52 +166,27 @@ def figure(rows: list[dict], path: pathlib.Path, args) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    b = [r["buildings"] for r in rows]
     fig, (ax_t, ax_m) = plt.subplots(1, 2, figsize=(11, 4.2))
-    ours_s = [r["ours"]["ms"] / 1e3 for r in rows]
-    ax_t.loglog(b, ours_s, "o-", label=f"ours ({args.solver}), solve")
+
+    def series(ax, key, field, style, label, scale=1.0):
+        """One line of the rows that measured `key` (ours, also, reference)."""
+        picked = [r for r in rows if r.get(key)]
+        if picked:
+            x = [r["buildings"] for r in picked]
+            ax.loglog(x, [r[key][field] * scale for r in picked], style, label=label)
+
+    series(ax_t, "ours", "ms", "o-", f"ours ({args.solver}), solve", 1e-3)
     if max(r["ours"]["build_s"] for r in rows) >= 1e-2:  # ipm has nothing to build
-        ax_t.loglog(b, [r["ours"]["build_s"] for r in rows], "s--", label="ours, one-off build")
-    other = [r for r in rows if r.get("also")]
-    if other:
-        ax_t.loglog(
-            [r["buildings"] for r in other],
-            [r["also"]["ms"] / 1e3 for r in other],
-            "d-",
-            label=f"{args.also}, solve",
-        )
-        ax_t.loglog(
-            [r["buildings"] for r in other],
-            [r["also"]["build_s"] for r in other],
-            "d:",
-            label=f"{args.also}, one-off build",
-        )
-    ref = [r for r in rows if r.get("reference")]
-    if ref:
-        ax_t.loglog(
-            [r["buildings"] for r in ref],
-            [r["reference"]["ms"] / 1e3 for r in ref],
-            "^-",
-            label="HiGHS interior point, solve",
-        )
+        series(ax_t, "ours", "build_s", "s--", "ours, one-off build")
+    series(ax_t, "also", "ms", "d-", f"{args.also}, solve", 1e-3)
+    series(ax_t, "also", "build_s", "d:", f"{args.also}, one-off build")
+    series(ax_t, "reference", "ms", "^-", "HiGHS interior point, solve", 1e-3)
     ax_t.loglog([1000], [2.0], "k*", ms=10, label="goal: 1,000 buildings in 2 s")
     ax_t.set(xlabel="buildings", ylabel="seconds", title="time per FHC solve")
     ax_t.legend(fontsize=8)
-    ax_m.loglog(b, [r["ours"]["peak_mb"] for r in rows], "o-", label="ours (process peak)")
-    if other:
-        ax_m.loglog(
-            [r["buildings"] for r in other],
-            [r["also"]["peak_mb"] for r in other],
-            "d-",
-            label=f"{args.also} (process peak)",
-        )
-    if ref:
-        ax_m.loglog(
-            [r["buildings"] for r in ref],
-            [r["reference"]["peak_mb"] for r in ref],
-            "^-",
-            label="HiGHS (process peak)",
-        )
+    series(ax_m, "ours", "peak_mb", "o-", "ours (process peak)")
+    series(ax_m, "also", "peak_mb", "d-", f"{args.also} (process peak)")
+    series(ax_m, "reference", "peak_mb", "^-", "HiGHS (process peak)")
     ax_m.set(xlabel="buildings", ylabel="MB", title="peak memory of one size")
     ax_m.legend(fontsize=8)
     fig.suptitle(
