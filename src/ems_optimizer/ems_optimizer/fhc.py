@@ -342,27 +342,10 @@ class FhcProblem:
             values["terminal"] = terminal_values(
                 self.terminal_value, eta, weights, price, carbon, base_p, base_e
             )
-        if self.solver == "ipm":
-            return self._solve_ipm(values, capacity, forecast, weights, price, carbon, prev)
-        p = np.concatenate([np.asarray(values[k], float).ravel() for k in self._p_sizes])
-        ubx = np.full(self._nx, np.inf)
-        ubx[: 2 * B * H] = np.tile(np.repeat(power, H), 2)
-        ubx[2 * B * H : 3 * B * H] = np.repeat(capacity, H)
-
-        start = time.perf_counter()
-        result = self._solver(
-            x0=self._x0, p=p, lbx=self._lbx, ubx=ubx, lbg=self._lbg, ubg=self._ubg
-        )
-        solve_time = time.perf_counter() - start
-        stats = self._solver.stats()
-        xs = np.asarray(result["x"]).ravel()
-        c, d, soc = (xs[k * B * H : (k + 1) * B * H].reshape(B, H) for k in range(3))
-        energy = c - d
-        status = str(stats.get("return_status", "failed"))
+        run = self._run_ipm if self.solver == "ipm" else self._run_casadi
+        energy, soc, status, finite, solve_time = run(values, power, capacity)
         if status == _SUCCESS[self.solver]:
-            status = (
-                SolveStatus.OPTIMAL.value if np.all(np.isfinite(xs)) else "non-finite solution"
-            )
+            status = SolveStatus.OPTIMAL.value if finite else "non-finite solution"
         objective = schedule_objective(
             energy, forecast, weights, price, carbon, prev, self.switching_weight
         )
@@ -373,8 +356,26 @@ class FhcProblem:
             objective -= float(values["terminal"] @ soc[:, -1])
         return FhcSolution(energy, soc, objective, status, solve_time, self.solver)
 
-    def _solve_ipm(self, values, capacity, forecast, weights, price, carbon, prev) -> FhcSolution:
-        from ems_optimizer import ipm  # numba compiles on first use; piqp users never pay
+    def _run_casadi(self, values, power, capacity):
+        """(energy, soc, the plugin's status, all values finite, seconds) of CasADi's solve."""
+        B, H = self.n_buildings, self.horizon
+        p = np.concatenate([np.asarray(values[k], float).ravel() for k in self._p_sizes])
+        ubx = np.full(self._nx, np.inf)
+        ubx[: 2 * B * H] = np.tile(np.repeat(power, H), 2)
+        ubx[2 * B * H : 3 * B * H] = np.repeat(capacity, H)
+        start = time.perf_counter()
+        result = self._solver(
+            x0=self._x0, p=p, lbx=self._lbx, ubx=ubx, lbg=self._lbg, ubg=self._ubg
+        )
+        solve_time = time.perf_counter() - start
+        status = str(self._solver.stats().get("return_status", "failed"))
+        xs = np.asarray(result["x"]).ravel()
+        c, d, soc = (xs[k * B * H : (k + 1) * B * H].reshape(B, H) for k in range(3))
+        return c - d, soc, status, bool(np.all(np.isfinite(xs))), solve_time
+
+    def _run_ipm(self, values, power, capacity):
+        """The same from ipm.py (numba compiles it on first use; piqp users never pay)."""
+        from ems_optimizer import ipm
 
         def with_floor(name):  # ipm wants piece 0, the (0, 0) that fhc states as u >= 0
             slopes, icpts = values[name + "_slope"], values[name + "_icpt"]
@@ -386,7 +387,7 @@ class FhcProblem:
         result = ipm.solve(
             values["soc0"],
             capacity,
-            values["power"],
+            power,
             values["eta"],
             with_floor("cost"),
             with_floor("carbon"),
@@ -397,17 +398,8 @@ class FhcProblem:
         )
         solve_time = time.perf_counter() - start
         energy = result.charge - result.discharge
-        status = result.status
-        if status == ipm.SOLVED:
-            status = (
-                SolveStatus.OPTIMAL.value if np.all(np.isfinite(energy)) else "non-finite solution"
-            )
-        objective = schedule_objective(
-            energy, forecast, weights, price, carbon, prev, self.switching_weight
-        )
-        if self.terminal_value:
-            objective -= float(values["terminal"] @ result.soc[:, -1])
-        return FhcSolution(energy, result.soc, objective, status, solve_time, self.solver)
+        finite = bool(np.all(np.isfinite(energy)) and np.all(np.isfinite(result.soc)))
+        return energy, result.soc, result.status, finite, solve_time
 
 
 def auto_solver(n_buildings: int, n_scenarios: int, peak_weight: float = 0.0) -> str:
