@@ -61,6 +61,34 @@ def test_perfect_scenarios_are_copies():
     assert scen.shape == (4, 2, 3) and np.all(scen == point)
 
 
+def test_spread_scales_each_scenarios_deviation_from_the_point():
+    point = np.random.default_rng(4).normal(2.0, 1.0, size=(3, 5))
+    level = np.full(3, 0.7)
+    lib = _synthetic_library(leads=5)
+    for name, kw in (("gaussian_proportional", {}), ("residual_trajectories", {"library": lib})):
+        plain = make_generator(name, 9, seed=2, **kw)
+        assert make_generator(name, 9, seed=2, spread=1.0, **kw).__class__ is plain.__class__
+        drawn = plain.draw(40, point, level)
+        for spread in (0.0, 0.5, 1.7):
+            wide = make_generator(name, 9, seed=2, spread=spread, **kw)
+            assert (wide.name, wide.n_scenarios) == (name, 9)
+            fan = wide.draw(40, point, level)
+            assert fan.shape == drawn.shape
+            np.testing.assert_allclose(fan - point, spread * (drawn - point), atol=1e-12)
+        # by hand: one scenario of one building and lead
+        i, b, k = 3, 1, 2
+        expected = point[b, k] + 1.7 * (drawn[i, b, k] - point[b, k])
+        assert make_generator(name, 9, 2, spread=1.7, **kw).draw(40, point, level)[
+            i, b, k
+        ] == pytest.approx(expected, abs=1e-12)
+
+
+@pytest.mark.parametrize("spread", [-0.1, float("nan"), float("inf")])
+def test_a_bad_spread_is_refused_by_name(spread):
+    with pytest.raises(ValueError, match="scenario_spread"):
+        make_generator("gaussian_proportional", 3, spread=spread)
+
+
 def _synthetic_library(days=30, donors=3, leads=6):
     """Each trajectory is constant across leads,
     equal to 100 * hour-of-day + donor + day / 1000."""
@@ -297,6 +325,30 @@ def test_factory_perfect_generator_and_residual_library_beside_the_model(tmp_pat
     errors = (fc.scenarios - fc.point) / service.level()[None, :, None]
     # origin 3: the library's hour-3 trajectories (round: the fan travels at 13 significant bits)
     assert np.all(np.round(errors / 100.0) == 3)
+
+    # the run's scenario_spread reaches the generator: the same draws, twice as far out
+    wide = make_forecast_service(
+        {
+            **params,
+            "forecast": "scenarios",
+            "generator": "residual_trajectories",
+            "model_path": str(model_file),
+            "scenario_spread": 2.0,
+        },
+        progress=False,
+    )
+    for step in range(1, 4):
+        fc_wide = wide.on_observation(
+            step,
+            data.non_shiftable_load_kwh[step - 1],
+            data.solar_generation_kwh[step - 1],
+            data.exogenous[step - 1],
+        )
+    np.testing.assert_array_equal(fc_wide.point, fc.point)
+    rounding = 3 * 2.0**-13 * np.abs(fc_wide.scenarios).max()  # both fans travel at 13 bits
+    np.testing.assert_allclose(
+        fc_wide.scenarios - fc.point, 2.0 * (fc.scenarios - fc.point), rtol=0, atol=rounding
+    )
 
     # the level it scales by is the model's own normalising feature, also on a padded cold start
     online = OnlineForecaster(model)

@@ -28,6 +28,8 @@
     generator: "gaussian_proportional"
     # equiprobable scenarios per forecast (forecast=scenarios) (>= 1)
     n_scenarios: 75
+    # each scenario's deviation from the point forecast, scaled by this (forecast=scenarios; 1: as the generator draws it) (>= 0)
+    scenario_spread: 1.0
     # trained forecaster; empty: the cached default
     model_path: ""
     # stability-aware revision: weight of the previous issue at the last lead; 0: off (>= 0; < 1)

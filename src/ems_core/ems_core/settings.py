@@ -89,6 +89,13 @@ class ForecastSettings:
     n_scenarios: int = setting(
         75, "equiprobable scenarios per forecast (forecast=scenarios)", "", 1
     )
+    scenario_spread: float = setting(
+        1.0,
+        "each scenario's deviation from the point forecast, scaled by this (forecast=scenarios; "
+        "1: as the generator draws it)",
+        "",
+        0.0,
+    )
     model_path: str = setting("", "trained forecaster; empty: the cached default")
     revision_blend: float = setting(
         0.0,

@@ -157,7 +157,8 @@ def make_forecast_service(params: dict, progress: bool = True, on_reload=None):
         library = load_or_fit_library(
             library_model, store.model_path(n_leads, seed, given), progress
         )
-    generator = make_generator(generator_name, n_scenarios, seed, library)
+    spread = float(params.get("scenario_spread", 1.0))
+    generator = make_generator(generator_name, n_scenarios, seed, library, spread)
     return ForecastService(
         online,
         v_f,

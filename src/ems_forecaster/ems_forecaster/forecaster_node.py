@@ -58,6 +58,7 @@ class ForecasterNode(Node):
                     "forecast",
                     "generator",
                     "n_scenarios",
+                    "scenario_spread",
                     "model_path",
                     "revision_blend",
                     "replay_bag",

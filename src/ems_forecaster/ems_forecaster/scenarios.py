@@ -148,19 +148,46 @@ class ResidualTrajectories:
         return point + errors * np.asarray(level, float)[:, None]
 
 
+class Spread:
+    """Another generator's scenarios with each one's deviation from the point scaled by
+    ``spread``: point + spread (scenario - point). The fan that is best to plan with need not be
+    the one with the best Energy Score, so its width is a decision setting (chosen on phase 2).
+    """
+
+    def __init__(self, inner, spread: float):
+        if not (np.isfinite(spread) and spread >= 0):
+            raise ValueError(f"scenario_spread: expected a finite value >= 0, got {spread}")
+        self.inner, self.spread = inner, float(spread)
+        self.name, self.n_scenarios = inner.name, inner.n_scenarios
+
+    def draw(self, origin: int, point: np.ndarray, level: np.ndarray | None = None) -> np.ndarray:
+        """The inner generator's scenarios [N, B, L], widened or narrowed about ``point``."""
+        fan = self.inner.draw(origin, point, level)
+        point = np.asarray(point, float)
+        return point + self.spread * (fan - point)
+
+
 def make_generator(
-    name: str, n_scenarios: int, seed: int = 0, library: ResidualLibrary | None = None
+    name: str,
+    n_scenarios: int,
+    seed: int = 0,
+    library: ResidualLibrary | None = None,
+    spread: float = 1.0,
 ):
-    """The generator called ``name``; ``residual_trajectories`` needs the ``library``."""
+    """The generator called ``name``; ``residual_trajectories`` needs the ``library``. A
+    ``spread`` other than 1 scales the scenarios' deviations from the point (:class:`Spread`).
+    """
     if name == "gaussian_proportional":
-        return GaussianProportional(n_scenarios, seed)
-    if name == "perfect":
-        return PerfectScenarios(n_scenarios)
-    if name == "residual_trajectories":
+        generator = GaussianProportional(n_scenarios, seed)
+    elif name == "perfect":
+        generator = PerfectScenarios(n_scenarios)
+    elif name == "residual_trajectories":
         if library is None:
             raise ValueError("generator: residual_trajectories needs a residual library")
-        return ResidualTrajectories(library, n_scenarios, seed)
-    raise ValueError(f"generator: unknown {name!r}; choose one of {', '.join(GENERATORS)}")
+        generator = ResidualTrajectories(library, n_scenarios, seed)
+    else:
+        raise ValueError(f"generator: unknown {name!r}; choose one of {', '.join(GENERATORS)}")
+    return generator if spread == 1.0 else Spread(generator, spread)
 
 
 FOLD_TREES = 100
