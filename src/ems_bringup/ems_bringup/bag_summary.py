@@ -30,8 +30,10 @@ def read_run_bag(path: pathlib.Path, start: int, fan_hours: list[int] | None = N
             solve_s += float(msg.solve_time_s)
             n_solves += 1
         elif m.topic == "/ems/forecast":
+            # Copies: a decoded array is a view of its message's bytes, so keeping it would keep
+            # the whole fan of every hour (1.5 MB an hour at 100 buildings) alive.
             msg = store.deserialize_cdr(m.data, m.msgtype)
-            points[int(msg.origin_step)] = np.asarray(msg.point).reshape(
+            points[int(msg.origin_step)] = np.array(msg.point).reshape(
                 len(msg.building_ids), int(msg.horizon)
             )
             if not (
@@ -40,7 +42,7 @@ def read_run_bag(path: pathlib.Path, start: int, fan_hours: list[int] | None = N
                 else is_fan_origin(int(msg.origin_step), start)
             ):
                 continue
-            forecasts[int(msg.origin_step)] = np.asarray(msg.scenarios).reshape(
+            forecasts[int(msg.origin_step)] = np.array(msg.scenarios).reshape(
                 int(msg.n_scenarios), len(msg.building_ids), int(msg.horizon)
             )
     return {

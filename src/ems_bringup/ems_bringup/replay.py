@@ -55,7 +55,7 @@ def _plans(bag) -> dict[int, np.ndarray]:
     for m in read_bag(bag, ["/ems/plan"]):
         msg = store.deserialize_cdr(m.data, m.msgtype)
         if is_optimal(msg.status):
-            out[int(msg.origin_step)] = np.asarray(msg.energy_kwh, float)
+            out[int(msg.origin_step)] = np.array(msg.energy_kwh, float)  # not a view of the bytes
     return out
 
 
