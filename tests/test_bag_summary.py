@@ -8,7 +8,7 @@ from builtin_interfaces.msg import Time
 from rclpy.serialization import serialize_message
 
 from ems_bringup.bag_summary import read_run_bag
-from ems_bringup.report import is_fan_origin
+from ems_bringup.report import chart_fan, is_fan_origin
 from ems_core.contract import FORECAST
 from ems_forecaster.forecaster_node import forecast_msg
 from ems_forecaster.service import IssuedForecast
@@ -42,10 +42,13 @@ def test_the_summary_keeps_every_point_and_the_fan_charts_fans_not_the_messages(
         np.testing.assert_array_equal(summary["points"][k], _fan(k).point)
     fans = [k for k in range(1, HOURS + 1) if is_fan_origin(k, 0)]
     assert sorted(summary["forecasts"]) == fans
-    for k in fans:
-        np.testing.assert_allclose(summary["forecasts"][k], _fan(k).scenarios, rtol=2.0**-12)
-    # What it returns is its whole cost: the points and the few fans, not every hour's message
-    # (120 x 57.6 kB = 6.9 MB when each point was a view of its message's bytes).
-    needed = HOURS * B * H * 8 + len(fans) * N * B * H * 8
+    for k in fans:  # the chart's: the district's fan
+        district = summary["forecasts"][k]
+        assert district.shape == (N, 1, H)
+        np.testing.assert_allclose(district, chart_fan(_fan(k).scenarios), rtol=1e-12)
+        np.testing.assert_allclose(district[:, 0], _fan(k).scenarios.sum(axis=1), rtol=1e-12)
+    # What it returns is its whole cost: the points and the district fans, not every hour's
+    # message (120 x 57.6 kB = 6.9 MB when each point was a view of its message's bytes).
+    needed = HOURS * B * H * 8 + len(fans) * N * H * 8
     assert held < needed + 1_000_000, (held, needed)
     assert summary["counts"][FORECAST.name] == HOURS

@@ -1,5 +1,5 @@
 """What the run's bag says: message counts, the last metrics report, the forecasts of the fan chart
-and the revision plot, and the optimiser's solve times.
+(the district's, `report.chart_fan`) and the revision plot, and the optimiser's solve times.
 """
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import numpy as np
 
 from ems_sim.bag import ems_typestore, read_bag
 
-from .report import is_fan_origin
+from .report import chart_fan, is_fan_origin
 
 
 def read_run_bag(path: pathlib.Path, start: int, fan_hours: list[int] | None = None) -> dict:
@@ -42,8 +42,10 @@ def read_run_bag(path: pathlib.Path, start: int, fan_hours: list[int] | None = N
                 else is_fan_origin(int(msg.origin_step), start)
             ):
                 continue
-            forecasts[int(msg.origin_step)] = np.array(msg.scenarios).reshape(
-                int(msg.n_scenarios), len(msg.building_ids), int(msg.horizon)
+            forecasts[int(msg.origin_step)] = chart_fan(
+                np.asarray(msg.scenarios).reshape(
+                    int(msg.n_scenarios), len(msg.building_ids), int(msg.horizon)
+                )
             )
     return {
         "metrics": metrics,

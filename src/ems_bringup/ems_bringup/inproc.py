@@ -21,7 +21,7 @@ from ems_sim.community import Community
 from ems_sim.loop import ControlLoop
 from ems_site.source import of_params
 
-from .report import is_fan_origin
+from .report import chart_fan, is_fan_origin
 
 
 def run_inproc(cfg: dict, progress: bool = True) -> dict:
@@ -57,7 +57,7 @@ def run_inproc(cfg: dict, progress: bool = True) -> dict:
         )
         if fc is not None:
             if is_fan_origin(fc.origin_step, com.start):
-                fan[fc.origin_step] = fc.scenarios
+                fan[fc.origin_step] = chart_fan(fc.scenarios)
             points[fc.origin_step] = fc.point
             metrics.on_forecast(
                 fc.origin_step,

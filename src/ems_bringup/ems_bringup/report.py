@@ -21,6 +21,14 @@ def is_fan_origin(origin: int, start: int) -> bool:
     return (origin - start) % FAN_EVERY_H == 0
 
 
+def chart_fan(scenarios) -> np.ndarray:
+    """What a run keeps of a fan [N, B, L] for the chart, which shows the district: its sum over
+    the buildings, [N, 1, L]. Whole fans, one every FAN_EVERY_H hours of a year, would take
+    gigabytes at a thousand buildings.
+    """
+    return np.asarray(scenarios, dtype=float).sum(axis=1, keepdims=True)
+
+
 def plot_figures(
     out,
     ts,
@@ -29,7 +37,8 @@ def plot_figures(
     points: dict | None = None,
     fan_hours: list[int] | None = None,
 ) -> None:
-    """Every figure of a run folder. forecasts: origin -> [N, B, H_F] for the fan chart (origins
+    """Every figure of a run folder. forecasts: origin -> [N, B, H_F] or the district's
+    [N, 1, H_F] (`chart_fan`) for the fan chart (origins
     ``fan_hours``, default every 12 h of the week shown); points: origin -> [B, H_F] for the
     revision plot (left out when not given).
     """
@@ -131,7 +140,7 @@ def plot_report(
             and (o in fan_hours if fan_hours else is_fan_origin(o, week_start))
         )
         for i, o in enumerate(origins):
-            fc = np.asarray(forecasts[o])  # [N, B, L]
+            fc = np.asarray(forecasts[o])  # [N, B, L], or the district's [N, 1, L] (chart_fan)
             district_fc = fc.sum(axis=1)
             hours = x(np.arange(o, o + district_fc.shape[1]))
             color = plt.cm.viridis(i / max(1, len(origins) - 1))
