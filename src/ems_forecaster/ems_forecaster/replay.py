@@ -14,32 +14,56 @@ from .service import IssuedForecast
 
 
 class RecordedForecasts:
-    """Serves the forecasts recorded in a bag at their origins, in place of a ForecastService."""
+    """Serves the forecasts recorded in a bag at their origins, in place of a ForecastService.
+
+    A year's fans of a large district do not fit in memory (13 GB at 100 buildings), so the bag
+    is read twice over: once at the start for an index (origin -> the last message recorded for
+    it), then as the run asks, in order; a request behind the reader starts it again.
+    """
 
     def __init__(self, bag: str | pathlib.Path):
-        from ems_sim.bag import ems_typestore, read_bag
+        from ems_sim.bag import ems_typestore
 
-        store = ems_typestore()
-        self.by_origin: dict[int, IssuedForecast] = {}
-        for m in read_bag(bag, ["/ems/forecast"]):
-            msg = store.deserialize_cdr(m.data, m.msgtype)
-            b, h, n = len(msg.building_ids), int(msg.horizon), int(msg.n_scenarios)
-            self.by_origin[int(msg.origin_step)] = IssuedForecast(
-                int(msg.origin_step),
-                int(msg.next_origin_step),
-                np.asarray(msg.point, float).reshape(b, h),
-                np.asarray(msg.scenarios, float).reshape(n, b, h),
-                np.asarray(msg.weights, float),
-                f"replay/{msg.method}",
-            )
-        if not self.by_origin:
+        self.bag, self._store = bag, ems_typestore()
+        self._index: dict[int, int] = {}
+        first = None
+        for i, msg in enumerate(self._messages()):
+            origin = int(msg.origin_step)
+            self._index[origin] = i
+            if first is None or origin < first[0]:
+                first = (origin, int(msg.next_origin_step), int(msg.n_scenarios))
+        if first is None:
             raise ValueError(f"replay_bag: {bag} has no /ems/forecast messages")
-        first = self.by_origin[min(self.by_origin)]
-        self.v_f = first.next_origin_step - first.origin_step
-        self.n_scenarios = first.scenarios.shape[0]
+        self.v_f, self.n_scenarios = first[1] - first[0], first[2]
+        self._reader, self._position, self._served = None, -1, None
+
+    def _messages(self):
+        from ems_sim.bag import read_bag
+
+        for m in read_bag(self.bag, ["/ems/forecast"]):
+            yield self._store.deserialize_cdr(m.data, m.msgtype)
 
     def on_observation(
         self, step: int, load_kwh=None, solar_kwh=None, exogenous_row=None
     ) -> IssuedForecast | None:
         """The forecast recorded at origin ``step``, or None if none was issued then."""
-        return self.by_origin.get(int(step))
+        i = self._index.get(int(step))
+        if i is None:
+            return None
+        if i == self._position:
+            return self._served
+        if self._reader is None or i < self._position:
+            self._reader, self._position = self._messages(), -1
+        while self._position < i:
+            msg = next(self._reader)
+            self._position += 1
+        b, h, n = len(msg.building_ids), int(msg.horizon), int(msg.n_scenarios)
+        self._served = IssuedForecast(
+            int(msg.origin_step),
+            int(msg.next_origin_step),
+            np.asarray(msg.point, float).reshape(b, h),
+            np.asarray(msg.scenarios, float).reshape(n, b, h),
+            np.asarray(msg.weights, float),
+            f"replay/{msg.method}",
+        )
+        return self._served
