@@ -284,17 +284,23 @@ def test_service_issues_the_fan_at_the_contract_precision_and_the_point_whole():
     assert np.all(repeated.scenarios == np.pi)
 
 
-def test_factory_perfect_generator_and_residual_library_beside_the_model(tmp_path):
-    params = dict(phase="3", buildings="", start_step=0, v_f=1, horizon=4, seed=0, n_scenarios=3)
-    perfect = make_forecast_service({**params, "forecast": "scenarios", "generator": "perfect"})
-    data = load_phase("3")
+def _third_forecast(service, data):
+    """The forecast a service issues after the data's first three hours."""
     for step in range(1, 4):
-        fc = perfect.on_observation(
+        fc = service.on_observation(
             step,
             data.non_shiftable_load_kwh[step - 1],
             data.solar_generation_kwh[step - 1],
             data.exogenous[step - 1],
         )
+    return fc
+
+
+def test_factory_perfect_generator_and_residual_library_beside_the_model(tmp_path):
+    params = dict(phase="3", buildings="", start_step=0, v_f=1, horizon=4, seed=0, n_scenarios=3)
+    perfect = make_forecast_service({**params, "forecast": "scenarios", "generator": "perfect"})
+    data = load_phase("3")
+    fc = _third_forecast(perfect, data)
     truth = data.uncontrollable_net_load_kwh[3:7].T
     np.testing.assert_allclose(fc.point, truth)
     assert fc.scenarios.shape == (3, 7, 4) and np.all(fc.scenarios == truth)
@@ -305,45 +311,28 @@ def test_factory_perfect_generator_and_residual_library_beside_the_model(tmp_pat
     beside = _synthetic_library(leads=4)
     beside.source = scenarios.library_source(model, model_file)
     beside.save(residual_library_path(model_file))  # found beside the model
-    service = make_forecast_service(
-        {
-            **params,
-            "forecast": "scenarios",
-            "generator": "residual_trajectories",
-            "model_path": str(model_file),
-        },
-        progress=False,
-    )
-    for step in range(1, 4):
-        fc = service.on_observation(
-            step,
-            data.non_shiftable_load_kwh[step - 1],
-            data.solar_generation_kwh[step - 1],
-            data.exogenous[step - 1],
+
+    def third_forecast(**more):  # the residual-trajectories service beside the model
+        service = make_forecast_service(
+            {
+                **params,
+                "forecast": "scenarios",
+                "generator": "residual_trajectories",
+                "model_path": str(model_file),
+                **more,
+            },
+            progress=False,
         )
+        return service, _third_forecast(service, data)
+
+    service, fc = third_forecast()
     assert fc.method == "lgbm+linear/residual_trajectories"
     errors = (fc.scenarios - fc.point) / service.level()[None, :, None]
     # origin 3: the library's hour-3 trajectories (round: the fan travels at 13 significant bits)
     assert np.all(np.round(errors / 100.0) == 3)
 
     # the run's scenario_spread reaches the generator: the same draws, twice as far out
-    wide = make_forecast_service(
-        {
-            **params,
-            "forecast": "scenarios",
-            "generator": "residual_trajectories",
-            "model_path": str(model_file),
-            "scenario_spread": 2.0,
-        },
-        progress=False,
-    )
-    for step in range(1, 4):
-        fc_wide = wide.on_observation(
-            step,
-            data.non_shiftable_load_kwh[step - 1],
-            data.solar_generation_kwh[step - 1],
-            data.exogenous[step - 1],
-        )
+    fc_wide = third_forecast(scenario_spread=2.0)[1]
     np.testing.assert_array_equal(fc_wide.point, fc.point)
     rounding = 3 * 2.0**-13 * np.abs(fc_wide.scenarios).max()  # both fans travel at 13 bits
     np.testing.assert_allclose(
