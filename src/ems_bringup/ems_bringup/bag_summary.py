@@ -31,7 +31,7 @@ def read_run_bag(path: pathlib.Path, start: int, fan_hours: list[int] | None = N
             n_solves += 1
         elif m.topic == "/ems/forecast":
             # Copies: a decoded array is a view of its message's bytes, so keeping it would keep
-            # the whole fan of every hour (1.5 MB an hour at 100 buildings) alive.
+            # every hour's whole fan alive (docs/results.md, "What a run holds in memory").
             msg = store.deserialize_cdr(m.data, m.msgtype)
             points[int(msg.origin_step)] = np.array(msg.point).reshape(
                 len(msg.building_ids), int(msg.horizon)

@@ -16,8 +16,8 @@ from .service import IssuedForecast
 class RecordedForecasts:
     """Serves the forecasts recorded in a bag at their origins, in place of a ForecastService.
 
-    A year's fans of a large district do not fit in memory (13 GB at 100 buildings), so the bag
-    is read twice over: once at the start for an index (origin -> the last message recorded for
+    A year's fans of a large district need not fit in memory (docs/results.md), so the bag is
+    read twice over: once at the start for an index (origin -> the last message recorded for
     it), then as the run asks, in order; a request behind the reader starts it again.
     """
 
